@@ -16,6 +16,7 @@ from drivers.cabinet import CabinetConfig, load_cabinet
 from drivers.errors import BusError, ConfigError, DriveError, HilError
 
 EXIT_FAULT, EXIT_CONFIG, EXIT_BUS = 1, 2, 3
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 
 
 def builtin_cabinet(name: str = "sim") -> Path:
@@ -125,12 +126,33 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil.session import EXPERIMENT1, format_table, run_session
+    from hil.experiment import load_experiment
+    from hil.metrics import format_table
+    from hil.session import SessionOptions, run_session
 
-    trials = EXPERIMENT1[:args.trials] if args.trials else EXPERIMENT1
-    results = run_session(_load(args), trials)
-    print(format_table(results))
-    return 0
+    experiment = load_experiment(args.plan)  # refused here, before anything starts
+    cabinet = _load(args)
+    if args.ilc_table is not None and not Path(args.ilc_table).is_file():
+        raise ConfigError(f"{args.ilc_table}: ILC table not found")
+    if args.table_out is not None and not Path(args.table_out).resolve().parent.is_dir():
+        raise ConfigError(f"{args.table_out}: its folder does not exist")
+    listen = _address(args.tracker_listen, "--tracker-listen", port_required=True)
+    options = SessionOptions(
+        experiment, profile=args.profile, seed=args.seed,
+        table_in=Path(args.ilc_table) if args.ilc_table else None,
+        table_out=Path(args.table_out) if args.table_out else None, trials=args.trials,
+        embedded=not args.external, tracker_listen=(listen[0], listen[1] or 0),
+        realtime=args.realtime)
+    result = run_session(cabinet, options, say=lambda s: print(s, flush=True))
+    if result.trials:
+        print(format_table(result.trials))
+    print(f"{result.cycles} cycles in {result.wall_s:.1f} s wall "
+          f"({result.cycles * cabinet.bus.cycle_time / max(result.wall_s, 1e-9):.2f} "
+          f"simulated s per wall s)" + (f", {result.overruns} overruns" if args.realtime else ""))
+    if result.stopped:
+        print(f"hil run: stopped: {result.stopped}", file=sys.stderr)
+        return EXIT_FAULT
+    return EXIT_INTERRUPTED if result.interrupted else 0
 
 
 def cmd_scan(args: argparse.Namespace) -> int:
@@ -239,14 +261,42 @@ def build_parser() -> argparse.ArgumentParser:
                         "report the fault with its error code)")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("run", help="a learning session: path, cascade and online path ILC "
-                       "(first version)", description="Experiment 1 of the paper on the "
-                       "embedded virtual cabinet (paper plant, virtual tracker on loopback, "
-                       "lock-step): 7 trials, λ̇ 0.1 then 0.12 trials/s, ILC off in trial 5; "
-                       "prints the per-trial table measured on the true TCP. First version: "
-                       "see hil/session.py for what is not there yet.")
+    p = sub.add_parser("run", help="a learning session: path, cascade and online path ILC",
+                       description="Run a trial plan: the path, the computed-torque cascade "
+                       "and the online path ILC of the paper, over CANopen. With no arguments: "
+                       "Experiment 1 of the paper (7 trials, λ̇ 0.1 then 0.12 trials/s, ILC "
+                       "off in trial 5) on the embedded virtual cabinet (paper plant, virtual "
+                       "tracker on loopback, lock-step), after the static joint-offset "
+                       "calibration; prints progress per trial and the per-trial table "
+                       "(Table II columns) measured on the plant's true TCP.",
+                       epilog="Examples: 'hil run --plan experiment1 --table-out learned.npz' "
+                       "then 'hil run --plan experiment2 --ilc-table learned.npz' (the paper's "
+                       "Experiment 2). A real cabinet: 'hil run --external --cabinet rig.toml "
+                       "--tracker-listen 0.0.0.0:5555' (the bus budget is checked first). "
+                       "Ctrl-C ramps λ̇ down and stops the drives; a second Ctrl-C quick-stops. "
+                       "Exit status: 0 done, 1 stopped by the supervisor or a fault (the reason "
+                       "is printed), 2 bad configuration, 3 bus error, 130 interrupted.")
     _cabinet_arg(p)
+    p.add_argument("--plan", default="experiment1",
+                   help="trial plan: a shipped name (experiment1, experiment2) or a plan file "
+                        "(TOML, see hil/experiment.py); default experiment1")
     p.add_argument("--trials", type=int, default=0, help="run only the first N trials")
+    p.add_argument("--profile", help="plant profile of the embedded cabinet: paper (default "
+                   "of sim.toml), rigid, or a profile file")
+    p.add_argument("--seed", type=int, default=1, help="seed of the virtual tracker (default 1)")
+    p.add_argument("--ilc-table", metavar="FILE", help="start from this learned table (.npz "
+                   "from --table-out); it must match the path, N and the joints")
+    p.add_argument("--table-out", metavar="FILE", help="write the learned table here after "
+                   "every learning trial (atomically)")
+    p.add_argument("--external", action="store_true",
+                   help="connect to the cabinet on the cabinet file's bus (a real one, or "
+                        "'hil sim-target') instead of the embedded one, and listen for a tracker")
+    p.add_argument("--tracker-listen", default="127.0.0.1:0", metavar="HOST:PORT",
+                   help="address the tracker receiver binds to (external sessions; default a "
+                        "free loopback port)")
+    p.add_argument("--realtime", action="store_true",
+                   help="pace SYNC on the wall clock with absolute deadlines and count "
+                        "overruns (default: lock-step, as fast as the CPU allows)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sim-target", help="run a virtual drive cabinet on a CAN bus",

@@ -1,71 +1,104 @@
-"""A learning session (issue 6, first version): the path, the cascade and the online path ILC
-over the fieldbus, against the embedded virtual cabinet with its tracker, trial after trial.
+"""A learning session: the path, the cascade and the online path ILC over the fieldbus, trial
+after trial, against the embedded virtual cabinet with its tracker (or a real cabinet).
 
 Placement ``controller`` (Fig. 2 of the paper): the drives run in CST, the controller closes the
 cascade (4)–(9) on the motor encoders and adds the ILC's joint correction ``u`` of (9). The ILC
 learns from the tracker: the position error ``e = x_r − x̂`` of the resampler's estimate at the
-tick, mapped to the main axes with the position Jacobian (12), the wrist axes from the encoders
-(17). The per-trial figures are measured on the plant's TRUE TCP (not on the tracker).
+cycle, mapped to the main axes with the position Jacobian (12), the wrist axes from the encoders
+(17). Before trial 0 the static joint-offset calibration of Sec. V (``hil/calibration.py``).
 
-Not yet here (see the issue): trial plans from files, the joint-offset calibration before trial 0,
-the drive placement, the supervisor's reactions beyond stopping on a fault, real-time pacing.
+Timing within one cycle k: ``collect`` gives the state at t_k (the drives sample on SYNC k), the
+tracker estimate is taken at t_k, the reference is λ(t_k); the command computed from them acts
+from SYNC k+1 on. The per-trial figures compare the reference of cycle k with the TRUE pose at
+t_k (simulated sessions only; ``hil/metrics.py``).
+
+The embedded virtual tracker is time-synchronised with the controller (as a tracker triggered by
+the controller, or synchronised by PTP): its timestamps are controller time. A free-running
+tracker's clock is estimated from arrival times instead (``ResamplerConfig.clock``); stamped
+once per lock-step cycle, arrivals are quantised to the cycle and the estimate is shifted by a
+fraction of a cycle (measured 0.4–0.7 ms, ~0.5 mm at 1 m/s: more than the ILC's target).
 """
 
 from __future__ import annotations
 
 import math
+import signal
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING
+from pathlib import Path as FilePath
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from drivers.cabinet import CabinetConfig
 from drivers.canopen.cia402 import Mode
+from drivers.canopen.drive_proxy import ProxyStatus
 from drivers.canopen.master import Master
 from drivers.canopen.objects import CONTROLWORD, TARGET_TORQUE
+from drivers.errors import ConfigError, HilError
 from drivers.tracker.codec import Status
 from drivers.tracker.receiver import UdpTrackerSource
-from drivers.tracker.resampler import Measurement, Resampler, ResamplerConfig
+from drivers.tracker.resampler import Estimate, Measurement, Resampler, ResamplerConfig
+from hil.calibration import CalibrationResult, calibrate
 from hil.control import ComputedTorque
 from hil.demo import embedded_channel
-from hil.ilc import IlcConfig, PathIlc
+from hil.experiment import Experiment, load_experiment
+from hil.ilc import IlcConfig, PathIlc, load_table, save_table
+from hil.metrics import TrialResult, orientation_errors, progress_line
 from hil.model.description import load_robot
 from hil.nominal import NominalModel
-from hil.path import load_path
-from hil.plan import load_plan
+from hil.path import Path, load_path
+from hil.plan import Plan, load_plan
+from hil.supervisor import Event, SafetyStop, Supervisor
 from hil.timing import make_timing
 
 if TYPE_CHECKING:
-    from hil.path import Path
-    from hil.plan import Plan
     from sim_target.cabinet import VirtualCabinet
-    from sim_target.tracker import TrackerConfig
+    from sim_target.mujoco_plant import MujocoPlant
 
-#: Experiment 1 of the paper: λ̇ 0.1 for trials 0–2, 0.12 for 3–6, ILC off in trial 5.
-EXPERIMENT1 = ((0.1, True), (0.1, True), (0.1, True), (0.12, True), (0.12, True),
-               (0.12, False), (0.12, True))
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """What a user changes about a session (see ``hil run --help``).
+
+    Attributes:
+        experiment: the trial plan.
+        profile: plant profile of the embedded cabinet (None: the cabinet file's).
+        seed: seed of the virtual tracker's noise (the plant profile has its own).
+        table_in: start from this learned table (.npz).
+        table_out: write the table here at the end of every trial (atomically).
+        trials: run only the first N trials (0: all).
+        embedded: run the virtual cabinet and tracker in this process; False: a real cabinet
+            on the cabinet file's bus and a tracker streaming to ``tracker_listen``.
+        tracker_listen: (host, port) the tracker receiver binds to (external sessions).
+        realtime: pace SYNC on the wall clock (absolute deadlines, overruns counted).
+    """
+
+    experiment: Experiment
+    profile: str | None = None
+    seed: int = 1
+    table_in: FilePath | None = None
+    table_out: FilePath | None = None
+    trials: int = 0
+    embedded: bool = True
+    tracker_listen: tuple[str, int] = ("127.0.0.1", 0)
+    realtime: bool = False
 
 
 @dataclass
-class TrialResult:
-    """True TCP position error over one trial (m)."""
+class SessionResult:
+    """What a session did: per-trial figures, calibration, events, and why it ended."""
 
-    index: int
-    speed: float
-    learning: bool
-    errors: list[float] = field(default_factory=list)
-
-    @property
-    def max_mm(self) -> float:
-        return 1e3 * max(self.errors) if self.errors else math.nan
-
-    @property
-    def rms_mm(self) -> float:
-        if not self.errors:
-            return math.nan
-        return 1e3 * math.sqrt(float(np.mean(np.square(self.errors))))
+    trials: list[TrialResult]
+    calibration: CalibrationResult | None = None
+    events: list[Event] = field(default_factory=list)
+    stopped: str | None = None  #: the cause, if the supervisor stopped the robot
+    interrupted: bool = False  #: Ctrl-C / SIGTERM ended it early (ramped down)
+    cycles: int = 0
+    wall_s: float = 0.0
+    overruns: int = 0
 
 
 def controller_cabinet(cabinet: CabinetConfig) -> CabinetConfig:
@@ -75,104 +108,282 @@ def controller_cabinet(cabinet: CabinetConfig) -> CabinetConfig:
     return replace(cabinet, axes=axes)
 
 
-def run_session(cabinet: CabinetConfig, trials: Sequence[tuple[float, bool]] = EXPERIMENT1, *,
-                say: Callable[[str], None] = print) -> list[TrialResult]:
-    """Run ``trials`` ((λ̇ trials/s, ILC on) each) back to back; returns the per-trial figures."""
-    from sim_target.cabinet import VirtualCabinet  # the embedded cabinet
-    from sim_target.tracker import TrackerConfig, UdpSender, VirtualTracker
+def resolve_path(name: str) -> Path:
+    """``default`` (the shipped path) or a path file."""
+    return load_path(None if name == "default" else name)
 
+
+def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *,
+                say: Callable[[str], None] = print) -> SessionResult:
+    """Run a session; returns its figures. Configuration errors are raised before any motion."""
+    options = options or SessionOptions(load_experiment("experiment1"))
+    exp = options.experiment
+    trials = exp.trials[:options.trials] if options.trials else exp.trials
     robot = load_robot()
     model = NominalModel(robot)
-    path = load_path()
-    speeds = [s for s, _ in trials]
-    plan = load_plan(path, model, max(speeds))
-    cabinet = controller_cabinet(embedded_channel(cabinet))
-    dt = cabinet.bus.cycle_time
-    tracker_config = TrackerConfig(samples_per_datagram=1)
-    with UdpTrackerSource(max_per_read=200) as receiver, UdpSender(receiver.address) as sender:
-        sim = VirtualCabinet(cabinet, clock="sync", start_positions=list(plan.q_of(0.0)),
-                             tracker=VirtualTracker(tracker_config),
-                             tracker_send=sender.send_all).start()
-        master = Master(cabinet)
+    path = resolve_path(exp.path)
+    plan = load_plan(path, model, max(t.speed for t in trials))
+    ilc = PathIlc(_ilc_config(exp, path, robot.n_joints))
+    if options.table_in is not None:
+        tables = load_table(options.table_in, _table_keys(ilc.config, path))
+        ilc.set_tables(tables.alpha, tables.u)
+    elif exp.ilc_table == "required":
+        raise ConfigError(f"plan {exp.name!r} needs a learned table: give --ilc-table FILE")
+    if options.profile is not None:
+        cabinet = replace(cabinet, axes=tuple(replace(a, plant=options.profile)
+                                              for a in cabinet.axes))
+    cabinet = controller_cabinet(cabinet)
+    run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say)
+    with _tracker(options) as receiver:
+        if options.embedded:
+            from sim_target.cabinet import VirtualCabinet
+            from sim_target.tracker import UdpSender, VirtualTracker
+
+            cabinet = embedded_channel(cabinet)
+            tracker_config = _virtual_tracker_config(options.seed)
+            with UdpSender(receiver.address) as sender:
+                sim = VirtualCabinet(cabinet, clock="sync", start_positions=list(plan.q_of(0.0)),
+                                     tracker=VirtualTracker(tracker_config),
+                                     tracker_send=sender.send_all).start()
+                try:
+                    latency = tracker_config.latency_s - tracker_config.jitter_s
+                    return run.execute(Master(cabinet, lockstep=not options.realtime), receiver,
+                                       Resampler(ResamplerConfig(nominal_latency_s=latency,
+                                                                 clock="synchronized")),
+                                       _truth_of(sim))
+                finally:
+                    sim.shutdown()
+        return run.execute(Master(cabinet, lockstep=not options.realtime), receiver,
+                           Resampler(ResamplerConfig()), None)
+
+
+def _ilc_config(exp: Experiment, path: Path, n_joints: int) -> IlcConfig:
+    try:
+        return IlcConfig(n_joints=n_joints, closed=path.closed, **exp.ilc)
+    except TypeError as exc:  # a value of the wrong kind
+        raise ConfigError(f"{exp.source or exp.name}: [ilc]: {exc}") from None
+
+
+def _table_keys(cfg: IlcConfig, path: Path) -> dict[str, Any]:
+    return {"n_intervals": cfg.n_intervals, "n_joints": cfg.n_joints, "path_hash": path.digest}
+
+
+def _virtual_tracker_config(seed: int) -> Any:
+    from sim_target.tracker import TrackerConfig
+
+    # time-synchronised with the controller (see the module docstring); one sample per datagram
+    return TrackerConfig(samples_per_datagram=1, clock_offset_s=0.0, clock_drift=0.0, seed=seed)
+
+
+@contextmanager
+def _tracker(options: SessionOptions) -> Iterator[UdpTrackerSource]:
+    with UdpTrackerSource(options.tracker_listen, max_per_read=200) as receiver:
+        yield receiver
+
+
+def _truth_of(sim: VirtualCabinet) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
+    plant: MujocoPlant = sim.plant  # type: ignore[assignment]
+    if not hasattr(plant, "tcp_truth"):
+        raise ConfigError("a session on the embedded cabinet needs a MuJoCo plant profile "
+                          "('paper' or 'rigid'): its true TCP pose is what the figures measure")
+
+    def truth() -> tuple[np.ndarray, np.ndarray]:
+        pose = plant.tcp_truth()
+        return pose.position, pose.rotation
+
+    return truth
+
+
+class _Stop:
+    """SIGINT/SIGTERM during a session: the first ramps λ̇ down, the second quick-stops."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def __call__(self, signum: int, frame: object) -> None:
+        self.count += 1
+
+    @contextmanager
+    def installed(self) -> Iterator[_Stop]:
         try:
-            master.configure()
-            master.activate()
-            master.enable_all(each_cycle=lambda: master.set_targets(
-                list(model.gravity(np.asarray(master.positions())))))
-            say(f"session: {len(trials)} trials on the default path "
-                f"({plan.intervals} intervals), drives enabled")
-            return _trials(master, sim, receiver, model, path, plan, trials, dt,
-                           tracker_config, say)
+            old = [signal.signal(s, self) for s in (signal.SIGINT, signal.SIGTERM)]
+        except ValueError:  # not the main thread: no handlers, nothing to restore
+            yield self
+            return
+        try:
+            yield self
         finally:
-            master.shutdown()
-            sim.shutdown()
+            for s, h in zip((signal.SIGINT, signal.SIGTERM), old, strict=True):
+                signal.signal(s, h)
 
 
-def _trials(master: Master, sim: VirtualCabinet, receiver: UdpTrackerSource,
-            model: NominalModel, path: Path, plan: Plan, trials: Sequence[tuple[float, bool]],
-            dt: float, tracker_config: TrackerConfig,
-            say: Callable[[str], None]) -> list[TrialResult]:
-    from sim_target.mujoco_plant import MujocoPlant
+class _Run:
+    """One session's state and its cycle."""
 
-    plant = sim.plant
-    assert isinstance(plant, MujocoPlant), "a session needs the MuJoCo plant (its true TCP)"
-    latency_floor = tracker_config.latency_s - tracker_config.jitter_s
-    resampler = Resampler(ResamplerConfig(nominal_latency_s=latency_floor))
-    ilc = PathIlc(IlcConfig())
-    controller = ComputedTorque(model, dt)
-    timing = make_timing([s for s, _ in trials])
-    results = [TrialResult(i, s, on) for i, (s, on) in enumerate(trials)]
-    ilc.learning = ilc.output = trials[0][1]
-    previous: tuple[int, np.ndarray] | None = None
-    started = time.perf_counter()
-    trial = 0
-    while True:
-        report = master.collect()
-        if report.faults:
-            raise report.faults[0]
-        now = master.clock.now_ns()
-        for received in receiver.read_datagrams(0.0):
+    def __init__(self, exp: Experiment, trials: tuple[Any, ...], model: NominalModel, path: Path,
+                 plan: Plan, ilc: PathIlc, dt: float, options: SessionOptions,
+                 say: Callable[[str], None]) -> None:
+        self.exp, self.trials, self.model, self.path, self.plan = exp, trials, model, path, plan
+        self.ilc, self.dt, self.options, self.say = ilc, dt, options, say
+        robot = model.robot
+        self.names = robot.joint_names
+        self.supervisor = Supervisor(robot.lower, robot.upper, dt, say=say)
+        self.controller = ComputedTorque(model, dt)
+        self.offsets = np.zeros(robot.n_joints)
+        self.result = SessionResult([])
+
+    # -- one cycle ------------------------------------------------------------------------------
+    def _measure(self) -> tuple[np.ndarray, np.ndarray, Estimate]:
+        report = self.master.collect()
+        now = self.master.clock.now_ns()
+        self.supervisor.check_report(report, now * 1e-9)
+        for received in self.receiver.read_datagrams(0.0):
             for s in received.datagram.samples:
                 valid = bool(Status(s.status) & Status.VALID)
-                resampler.ingest(Measurement(s.t_ns, np.asarray(s.position),
-                                             np.asarray(s.sigma), valid, now))
-        if previous is not None:  # the plant's state now answers last cycle's command
-            truth = plant.tcp_truth().position
-            results[previous[0]].errors.append(float(np.linalg.norm(truth - previous[1])))
-        sample = timing.step()
-        if sample.done:
-            break
-        if sample.trial != trial:
-            say(f"{_progress(results[trial])}  ({time.perf_counter() - started:.0f} s)")
-            trial = sample.trial
-            ilc.learning = ilc.output = trials[trial][1]
-        q_r, qd_r, qdd_r = plan.reference(sample.lam, sample.lam_d, sample.lam_dd)
-        q, qd = np.asarray(master.positions()), np.asarray(master.velocities())
-        x_r = np.asarray(path.position(sample.lam))
-        estimate = resampler.estimate(now)
-        e_q = q_r - q  # wrist axes: encoders (17)
-        if estimate.valid:  # main axes: the tracker's error mapped by J_v (12)
-            jv = model.jacobian(q_r)[:3]
-            e_q[:3] = np.linalg.solve(jv[:, :3], (x_r - estimate.position)
-                                      - jv[:, 3:] @ e_q[3:])
-        u = ilc.step(sample.lam, sample.lam_d, e_q, qd_r - qd, estimate.valid, dt)
-        master.set_targets(list(controller.torque(q, qd, q_r, qd_r, qdd_r, u)))
-        master.send()
-        previous = (sample.trial, x_r)
-    say(_progress(results[trial]))
-    return results
+                self.resampler.ingest(Measurement(s.t_ns, np.asarray(s.position),
+                                                  np.asarray(s.sigma), valid, now))
+        q, qd = np.asarray(self.master.positions()), np.asarray(self.master.velocities())
+        return q, qd, self.resampler.estimate(now)
+
+    def _command(self, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, qd_r: np.ndarray,
+                 qdd_r: np.ndarray, u: np.ndarray | None) -> None:
+        self.supervisor.check_state(q, q_ref, self.master.clock.now_ns() * 1e-9, self.names)
+        self.master.set_targets(list(self.controller.torque(q, qd, q_ref, qd_r, qdd_r, u)))
+        self.master.send()
+
+    def _hold(self, q_ref: np.ndarray) -> np.ndarray | None:
+        q, qd, est = self._measure()
+        zero = np.zeros_like(q_ref)
+        self._command(q, qd, q_ref, zero, zero, None)
+        return est.position if est.valid else None
+
+    # -- the session ----------------------------------------------------------------------------
+    def execute(self, master: Master, receiver: UdpTrackerSource, resampler: Resampler,
+                truth: Callable[[], tuple[np.ndarray, np.ndarray]] | None) -> SessionResult:
+        self.master, self.receiver, self.resampler, self.truth = master, receiver, resampler, truth
+        started = time.perf_counter()
+        result = self.result
+        stop = _Stop()
+        try:
+            with stop.installed():
+                master.configure()
+                master.activate()
+                q0 = self.plan.q_of(0.0)
+                master.enable_all(each_cycle=lambda: master.set_targets(
+                    list(self.model.gravity(np.asarray(master.positions())))))
+                self.say(f"session {self.exp.name}: {len(self.trials)} trials on path "
+                         f"{self.path.name!r} ({self.plan.intervals} intervals), drives enabled")
+                self._calibrate(q0)
+                self._trials(stop, started)
+        except SafetyStop as exc:
+            result.stopped = str(exc)
+            self._quick_stop()
+        finally:
+            result.events = self.supervisor.events
+            result.cycles = master.clock.cycle
+            result.overruns = master.clock.overruns
+            master.shutdown()
+            result.wall_s = time.perf_counter() - started
+        return result
+
+    def _calibrate(self, q0: np.ndarray) -> None:
+        cal = self.exp.calibration
+        if not cal.enabled:
+            return
+        q_point, x_point = self.plan.q_of(cal.lam), self.path.position(cal.lam)
+        if cal.lam != 0.0:
+            raise ConfigError("calibration.lam other than 0 needs a move to the point: "
+                              "only the start point (lam = 0) is supported")
+        res = calibrate(self._hold, self.model, q_point, np.asarray(x_point), cal, self.dt)
+        self.offsets = res.offsets
+        self.result.calibration = res
+        before, after = (1e3 * float(np.linalg.norm(e)) for e in (res.error_before,
+                                                                  res.error_after))
+        offsets = ", ".join(f"{math.degrees(v) * 1e3:.1f}" for v in res.offsets[:3])
+        self.say(f"calibration at λ = {cal.lam:g}: TCP error {before:.3f} mm → {after:.3f} mm;"
+                 f" main-axis offsets {offsets} (1e-3°)")
+
+    def _trials(self, stop: _Stop, started: float) -> None:
+        trials, ilc, plan, path, model, dt = (self.trials, self.ilc, self.plan, self.path,
+                                              self.model, self.dt)
+        timing = make_timing([t.speed for t in trials])
+        results = self.result.trials
+        ilc.learning, ilc.output = trials[0].learning, trials[0].output
+        trial, rec = 0, _Recorder()
+        stopping = False
+        while True:
+            if stop.count and not stopping:
+                stopping = True
+                timing.stop()
+                self.supervisor.note(self.master.clock.now_ns() * 1e-9, "stop",
+                                     "interrupted: ramping λ̇ down (again to quick-stop)")
+                self.result.interrupted = True
+            if stop.count > 1:
+                raise SafetyStop("interrupted twice: quick stop")
+            q, qd, estimate = self._measure()
+            sample = timing.step()
+            if sample.done or sample.trial != trial:
+                results.append(self._finish(trial, rec, complete=not stopping or
+                                            sample.trial != trial))
+                self.say(progress_line(results[-1], time.perf_counter() - started))
+                if self.options.table_out is not None and trials[trial].learning:
+                    save_table(self.options.table_out, ilc, self._table_meta(trials[trial]))
+                if sample.done:
+                    return
+                trial, rec = sample.trial, _Recorder()
+                ilc.learning, ilc.output = trials[trial].learning, trials[trial].output
+            q_r, qd_r, qdd_r = plan.reference(sample.lam, sample.lam_d, sample.lam_dd)
+            q_ref = q_r + self.offsets
+            if self.truth is not None:  # the pose of this cycle against this cycle's reference
+                rec.add(sample.lam, *self.truth())
+            self.supervisor.check_tracker(estimate.valid, sample.time_ns * 1e-9)
+            e_q = q_ref - q  # wrist axes: encoders (17)
+            if estimate.valid:  # main axes: the tracker's error mapped by J_v (12)
+                jv = model.jacobian(q_ref)[:3]
+                x_r = np.asarray(path.position(sample.lam))
+                e_q[:3] = np.linalg.solve(jv[:, :3], (x_r - estimate.position)
+                                          - jv[:, 3:] @ e_q[3:])
+            u = ilc.step(sample.lam, sample.lam_d, e_q, qd_r - qd, estimate.valid, dt)
+            self._command(q, qd, q_ref, qd_r, qdd_r, u)
+
+    def _finish(self, index: int, rec: _Recorder, *, complete: bool) -> TrialResult:
+        t = self.trials[index]
+        res = TrialResult(index, t.speed, t.learning, t.output, complete=complete)
+        if rec.lams:
+            lam, x, r = (np.asarray(rec.lams), np.asarray(rec.positions),
+                         np.asarray(rec.rotations))
+            res.position = np.linalg.norm(np.asarray(self.path.position(lam)) - x, axis=1)
+            res.orientation = orientation_errors(np.asarray(self.path.rotation(lam)), r)
+        return res
+
+    def _table_meta(self, trial: Any) -> dict[str, Any]:
+        return {"path_hash": self.path.digest, "speed": trial.speed,
+                "experiment": self.exp.name, "joints": list(self.names)}
+
+    def _quick_stop(self) -> None:
+        """Quick stop of all axes, then a bounded wait for the drives to stop."""
+        master = self.master
+        try:
+            for proxy in master.proxies:
+                proxy.quick_stop()
+            for _ in range(round(1.0 / self.dt)):
+                master.collect()
+                master.send()
+                if all(p.status != ProxyStatus.IN_PROGRESS for p in master.proxies):
+                    break
+        except HilError as exc:
+            self.say(f"  quick stop: {exc}")
 
 
-def _progress(r: TrialResult) -> str:
-    return (f"  trial {r.index}: λ̇ {r.speed:.2f}  ILC {'on ' if r.learning else 'off'}"
-            f"  max {r.max_mm:.3f} mm  RMS {r.rms_mm:.3f} mm")
+class _Recorder:
+    """The truth pose of each cycle with the reference λ it is compared with."""
 
+    def __init__(self) -> None:
+        self.lams: list[float] = []
+        self.positions: list[np.ndarray] = []
+        self.rotations: list[np.ndarray] = []
 
-def format_table(results: Sequence[TrialResult]) -> str:
-    """The per-trial table (the position columns of the paper's Table II)."""
-    base = results[0].max_mm
-    lines = ["trial  λ̇ (1/s)  ILC   max e_x (mm)  RMS e_x (mm)  max vs trial 0"]
-    lines += [f"{r.index:5d}  {r.speed:8.2f}  {'on ' if r.learning else 'off'}  "
-              f"{r.max_mm:12.3f}  {r.rms_mm:12.3f}  {100 * r.max_mm / base:13.0f} %"
-              for r in results]
-    return "\n".join(lines)
+    def add(self, lam: float, position: np.ndarray, rotation: np.ndarray) -> None:
+        self.lams.append(lam)
+        self.positions.append(position)
+        self.rotations.append(rotation)

@@ -6,7 +6,8 @@ samples arrive late (transport latency with jitter), batched, sometimes dropped,
 own 1 kHz ticks. This module does that in three parts:
 
 * :class:`ClockEstimator` maps tracker time to controller time online (offset and drift) from the
-  lower envelope of ``arrival_ns - t_ns``;
+  lower envelope of ``arrival_ns - t_ns``; :class:`SynchronizedClock` is the map for a tracker
+  whose timestamps already are controller time (triggered by the controller, or PTP-synchronised);
 * :class:`Resampler` runs a filterpy :class:`~filterpy.kalman.KalmanFilter` (constant velocity or
   constant acceleration per axis, state stacked per axis) on the measurement timestamps, gates
   outliers with a chi-square test, predicts over drops and refuses to bridge gaps or beam breaks;
@@ -112,6 +113,12 @@ class ResamplerConfig:
             samples in a row, is a jump of a clock: the clock fit and the track restart and
             the output is invalid until the filter has warmed up again, s.
         clock_jump_confirm: consecutive samples above the envelope that confirm a jump.
+        clock: ``"estimate"``: the tracker runs free and its clock is estimated from arrivals
+            (:class:`ClockEstimator`); ``"synchronized"``: its timestamps are controller time
+            (the tracker is triggered by the controller or synchronised by PTP), nothing is
+            estimated. Estimation is only as good as the arrival stamps: stamped once per
+            control cycle (as a lock-step session does) they are quantised to the cycle, and the
+            envelope sits up to one cycle high — a time shift that at 1 m/s is up to 1 mm.
     """
 
     model: Literal["cv", "ca"] = "ca"
@@ -129,6 +136,7 @@ class ResamplerConfig:
     clock_forgetting: float = 0.98
     clock_jump_s: float = 0.02
     clock_jump_confirm: int = 50
+    clock: Literal["estimate", "synchronized"] = "estimate"
 
     def __post_init__(self) -> None:
         def need(ok: bool, key: str, allowed: str) -> None:
@@ -153,6 +161,7 @@ class ResamplerConfig:
         need(0.5 <= self.clock_forgetting <= 1.0, "clock_forgetting", "in [0.5, 1]")
         need(0.0 < self.clock_jump_s <= 10.0, "clock_jump_s", "in (0, 10] s")
         need(1 <= self.clock_jump_confirm <= 10_000, "clock_jump_confirm", "in [1, 10000]")
+        need(self.clock in ("estimate", "synchronized"), "clock", '"estimate" or "synchronized"')
 
 
 def _inv3(s: np.ndarray) -> np.ndarray:
@@ -257,6 +266,46 @@ class ClockEstimator:
         return self._t_ref + round((rel - self._a_ns) / (1.0 + self._b))
 
 
+class SynchronizedClock:
+    """The clock map of a tracker whose timestamps are controller time: the identity.
+
+    Same interface as :class:`ClockEstimator`; ``residual_ns`` is the transport delay beyond
+    ``nominal_latency_s`` (>= 0 up to jitter), so clock jumps are still detected.
+    """
+
+    drift = 0.0
+
+    def __init__(self, config: ResamplerConfig) -> None:
+        self._latency_ns = round(config.nominal_latency_s * _NS)
+        self._seen = False
+
+    @property
+    def ready(self) -> bool:
+        """True once at least one sample has been observed."""
+        return self._seen
+
+    def observe(self, t_ns: int, arrival_ns: int) -> None:
+        """Note a sample (nothing to estimate)."""
+        self._seen = True
+
+    def residual_ns(self, t_ns: int, arrival_ns: int) -> float:
+        """Transport delay beyond the nominal latency, ns."""
+        return float(arrival_ns - t_ns - self._latency_ns)
+
+    def to_controller(self, t_ns: int) -> int:
+        """Tracker time is controller time."""
+        return t_ns
+
+    def to_tracker(self, t_ctrl_ns: int) -> int:
+        """Controller time is tracker time."""
+        return t_ctrl_ns
+
+
+def make_clock(config: ResamplerConfig) -> ClockEstimator | SynchronizedClock:
+    """The clock map that ``config.clock`` asks for."""
+    return SynchronizedClock(config) if config.clock == "synchronized" else ClockEstimator(config)
+
+
 @dataclass
 class ResamplerCounters:
     """What the resampler did with its input (mutable, monotonic).
@@ -337,7 +386,7 @@ class Resampler:
         self._kf = KalmanFilter(dim_x=n, dim_z=3)
         self._kf.H = h
         self._g = h.copy()  # (3, n) position-from-state map for a prediction of dt
-        self.clock = ClockEstimator(cfg)
+        self.clock: ClockEstimator | SynchronizedClock = make_clock(cfg)
         self.counters = ResamplerCounters()
         self._jump_ns = cfg.clock_jump_s * _NS
         self._above = 0  # consecutive samples far above the clock envelope
@@ -395,7 +444,7 @@ class Resampler:
         """Feed one measurement (in stream order). Never raises for bad data; counts it."""
         if self.clock.ready and self._clock_jumped(m):
             self.counters.clock_jumps += 1
-            self.clock = ClockEstimator(self.config)
+            self.clock = make_clock(self.config)
             self._track = None  # its state is in the old time base: never carried over
             self._above = 0
         self.clock.observe(m.t_ns, m.arrival_ns)

@@ -1,0 +1,127 @@
+"""The session's supervisor: what is checked every cycle, and the reaction to each finding.
+
+| finding                                   | reaction                                        |
+|-------------------------------------------|-------------------------------------------------|
+| drive fault or EMCY, heartbeat loss       | quick stop of all axes; session ends, exit 3    |
+| TPDOs missing ``missing_limit`` cycles in  | quick stop of all axes; session ends, exit 3    |
+| a row (a single lost TPDO is bridged)     |                                                 |
+| following error |q_ref − q| > limit        | quick stop of all axes; session ends, exit 3    |
+| joint outside its limits (+ margin)       | quick stop of all axes; session ends, exit 3    |
+| tracker estimate invalid                  | learning pauses for those intervals (no update),|
+|                                           | the table stays applied; an event on change      |
+| Ctrl-C / SIGTERM                          | λ̇ ramps down, drives disabled, session ends      |
+| second Ctrl-C                             | quick stop of all axes                          |
+
+Every finding is an :class:`Event` with its time and cause. A reaction that stops the robot
+raises :class:`SafetyStop`; the session catches it, quick-stops and reports it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import NoReturn
+
+import numpy as np
+
+from drivers.canopen.master import CycleReport
+from drivers.errors import HilError
+
+
+class SafetyStop(HilError):
+    """The supervisor stopped the robot; the message is the cause."""
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something the session noted: time (s since start), kind, and text."""
+
+    time_s: float
+    kind: str
+    text: str
+
+
+@dataclass(frozen=True)
+class SupervisorLimits:
+    """Thresholds: following error (rad, per joint), cycles of missing TPDOs, joint-limit margin
+    (rad, beyond the description's limits), tracker loss (s) before an event."""
+
+    following_error: tuple[float, ...] = (0.02, 0.02, 0.02, 0.05, 0.05, 0.05)
+    missing_limit: int = 3
+    limit_margin: float = math.radians(0.5)
+    tracker_event_s: float = 0.05
+
+
+@dataclass
+class Supervisor:
+    """Per-cycle checks; ``events`` collects what was found, ``say`` shows it."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    dt: float
+    limits: SupervisorLimits = field(default_factory=SupervisorLimits)
+    say: Callable[[str], None] = print
+    events: list[Event] = field(default_factory=list)
+    missing_in_row: int = 0
+    lost_tpdo_cycles: int = 0
+    _tracker_bad: int = 0
+    _tracker_reported: bool = False
+
+    def note(self, time_s: float, kind: str, text: str) -> None:
+        self.events.append(Event(time_s, kind, text))
+        self.say(f"  [{time_s:8.3f} s] {kind}: {text}")
+
+    def _stop(self, time_s: float, text: str) -> NoReturn:
+        self.note(time_s, "fault", text)
+        raise SafetyStop(text)
+
+    def check_report(self, report: CycleReport, time_s: float) -> None:
+        """Faults, EMCY, lost nodes, missing TPDOs."""
+        if report.faults:
+            text = "; ".join(str(f) for f in report.faults)
+            self._stop(time_s, text)
+        if report.lost_nodes:
+            text = f"heartbeat lost: node(s) {', '.join(map(str, report.lost_nodes))}"
+            self._stop(time_s, text)
+        if report.status.missing:
+            self.lost_tpdo_cycles += 1
+            self.missing_in_row += 1
+            if self.missing_in_row >= self.limits.missing_limit:
+                ids = ", ".join(f"0x{c:03X}" for c in report.status.missing)
+                text = (f"TPDOs {ids} missing {self.missing_in_row} cycles in a row "
+                        f"(limit {self.limits.missing_limit})")
+                self._stop(time_s, text)
+        else:
+            self.missing_in_row = 0
+
+    def check_state(self, q: np.ndarray, q_ref: np.ndarray, time_s: float,
+                    names: tuple[str, ...]) -> None:
+        """Following error and joint limits (rad)."""
+        err = np.abs(q_ref - q)
+        m = self.limits.limit_margin
+        over = np.flatnonzero(err > np.asarray(self.limits.following_error))
+        out = np.flatnonzero((q < self.lower - m) | (q > self.upper + m))
+        if over.size:
+            j = int(over[0])
+            self._stop(time_s, f"following error on {names[j]}: {math.degrees(err[j]):.3f}° "
+                       f"(limit {math.degrees(self.limits.following_error[j]):.3f}°)")
+        if out.size:
+            j = int(out[0])
+            self._stop(time_s, f"{names[j]} at {math.degrees(q[j]):.3f}° outside its limits "
+                       f"[{math.degrees(self.lower[j]):.3f}, {math.degrees(self.upper[j]):.3f}]°")
+
+    def check_tracker(self, valid: bool, time_s: float) -> None:
+        """Tracker trouble: learning pauses (the ILC skips invalid intervals); an event."""
+        if valid:
+            if self._tracker_reported:
+                self.note(time_s, "tracker", f"estimate valid again after "
+                          f"{self._tracker_bad * self.dt:.3f} s; learning resumes")
+            self._tracker_bad, self._tracker_reported = 0, False
+            return
+        self._tracker_bad += 1
+        if not self._tracker_reported and self._tracker_bad * self.dt >= \
+                self.limits.tracker_event_s:
+            self._tracker_reported = True
+            self.note(time_s, "tracker", "estimate invalid (beam break, gap or stream "
+                      "stopped); learning paused, the table stays applied")

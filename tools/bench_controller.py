@@ -1,0 +1,73 @@
+"""Controller compute per cycle of `hil run`, without the bus: what the control thread spends.
+
+Per cycle, as in hil/session.py: resampler ingest of one tracker sample and estimate at the tick,
+the position Jacobian and the solve of (12), one ILC step (Algorithm 1), and the cascade (4)-(9)
+with the nominal model's rnea. Inputs follow the default plan's q_r(λ) at λ̇ = 0.12 (every cycle
+crosses 1.2 path intervals). Prints median and p99 per part and in total (µs); goal p99 <= 300.
+
+    .venv/bin/python tools/bench_controller.py [--cycles N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from drivers.tracker.resampler import Measurement, Resampler, ResamplerConfig
+from hil.control import ComputedTorque
+from hil.ilc import IlcConfig, PathIlc
+from hil.model.description import load_robot
+from hil.nominal import NominalModel
+from hil.path import load_path
+from hil.plan import load_plan
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=20_000)
+    args = ap.parse_args()
+    model = NominalModel(load_robot())
+    path = load_path()
+    plan = load_plan(path, model, 0.12)
+    ilc = PathIlc(IlcConfig(t_d=0.05))
+    ctrl = ComputedTorque(model, 1e-3)
+    res = Resampler(ResamplerConfig(clock="synchronized", nominal_latency_s=0.0027))
+    rng = np.random.default_rng(1)
+    parts = {"resampler": [], "mapping (12)": [], "ilc step": [], "cascade": []}
+    totals = []
+    lam_d = 0.12
+    for k in range(args.cycles):
+        lam = (k * 1e-3 * lam_d) % 1.0
+        q_r, qd_r, qdd_r = plan.reference(lam, lam_d, 0.0)
+        q = q_r + rng.normal(0, 1e-4, 6)
+        qd = qd_r + rng.normal(0, 1e-3, 6)
+        x = np.asarray(path.position(lam))
+        now = k * 1_000_000
+        t0 = time.perf_counter_ns()
+        res.ingest(Measurement(now - 3_000_000, x + rng.normal(0, 1e-5, 3), np.full(3, 1e-5),
+                               True, now))
+        est = res.estimate(now)
+        t1 = time.perf_counter_ns()
+        e_q = q_r - q
+        if est.valid:
+            jv = model.jacobian(q_r)[:3]
+            e_q[:3] = np.linalg.solve(jv[:, :3], (x - est.position) - jv[:, 3:] @ e_q[3:])
+        t2 = time.perf_counter_ns()
+        u = ilc.step(lam, lam_d, e_q, qd_r - qd, est.valid, 1e-3)
+        t3 = time.perf_counter_ns()
+        ctrl.torque(q, qd, q_r, qd_r, qdd_r, u)
+        t4 = time.perf_counter_ns()
+        for key, a, b in zip(parts, (t0, t1, t2, t3), (t1, t2, t3, t4), strict=True):
+            parts[key].append((b - a) / 1e3)
+        totals.append((t4 - t0) / 1e3)
+    skip = 1000  # warm-up
+    print(f"controller compute per cycle, {args.cycles - skip} cycles (µs):")
+    for key, vals in [*parts.items(), ("total", totals)]:
+        v = np.asarray(vals[skip:])
+        print(f"  {key:14s} median {np.median(v):7.1f}   p99 {np.percentile(v, 99):7.1f}")
+
+
+if __name__ == "__main__":
+    main()
