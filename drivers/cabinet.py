@@ -38,7 +38,7 @@ from drivers.canopen.busload import BusBudget, BusSpec, FrameSpec, check_budget,
 from drivers.canopen.cia402 import Mode
 from drivers.canopen.objects import ObjectKey, name_of, parse_object
 from drivers.errors import ConfigError
-from drivers.tomlfile import read_toml
+from drivers.tomlfile import only_keys, read_toml
 
 BUILTIN_EDS = "builtin:hil_virtual_drive"
 SHARED_RPDO_COB_ID = 0x200  # RPDO1 "of node 0": free in the predefined connection set
@@ -200,12 +200,12 @@ def load_cabinet(path: str | Path, *, check_bus_load: bool = True) -> CabinetCon
 
 def parse_cabinet(raw: Mapping[str, Any], *, source: Path | None = None) -> CabinetConfig:
     where = str(source) if source else "cabinet"
-    _only(raw, {"bus", "defaults", "axis", "timeouts", "master"}, where)
+    only_keys(raw, {"bus", "defaults", "axis", "timeouts", "master"}, where)
     bus = _parse_bus(_table(raw, "bus", where), f"{where}: [bus]")
     timeouts = _parse_simple(TimeoutConfig, raw.get("timeouts", {}), f"{where}: [timeouts]")
     master = _parse_simple(MasterConfig, raw.get("master", {}), f"{where}: [master]")
     defaults = raw.get("defaults", {})
-    _only(defaults, _AXIS_KEYS - {"name", "node_id"}, f"{where}: [defaults]")
+    only_keys(defaults, _AXIS_KEYS - {"name", "node_id"}, f"{where}: [defaults]")
     axes_raw = raw.get("axis")
     if not isinstance(axes_raw, list) or not axes_raw:
         raise ConfigError(f"{where}: needs at least one [[axis]] table")
@@ -227,12 +227,6 @@ def _table(raw: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
     return value
 
 
-def _only(raw: Mapping[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(raw) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; "
-                          f"allowed: {', '.join(sorted(allowed))}")
-
 
 def _number(raw: Mapping[str, Any], key: str, where: str, default: Any, *, low: float | None = None,
             high: float | None = None, integer: bool = False, exclusive_low: bool = False) -> Any:
@@ -251,7 +245,7 @@ def _number(raw: Mapping[str, Any], key: str, where: str, default: Any, *, low: 
 
 
 def _parse_bus(raw: Mapping[str, Any], where: str) -> BusConfig:
-    _only(raw, set(BusConfig.__dataclass_fields__), where)
+    only_keys(raw, set(BusConfig.__dataclass_fields__), where)
     for key in ("interface", "channel"):
         if not isinstance(raw.get(key), str) or not raw[key]:
             raise ConfigError(f"{where}: {key} must be a non-empty string")
@@ -287,7 +281,7 @@ def _parse_bus(raw: Mapping[str, Any], where: str) -> BusConfig:
 def _parse_simple(cls: Any, raw: Any, where: str) -> Any:
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{where}: must be a table")
-    _only(raw, set(cls.__dataclass_fields__), where)
+    only_keys(raw, set(cls.__dataclass_fields__), where)
     defaults = cls()
     values = {}
     for key in cls.__dataclass_fields__:
@@ -300,7 +294,7 @@ def _parse_simple(cls: Any, raw: Any, where: str) -> Any:
 
 
 def _parse_axis(raw: Mapping[str, Any], bus: BusConfig, where: str) -> AxisConfig:
-    _only(raw, _AXIS_KEYS, where)
+    only_keys(raw, _AXIS_KEYS, where)
     name = raw.get("name")
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: name must be a non-empty string")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -33,3 +34,12 @@ def numbers(value: Any, count: int, where: str) -> tuple[float, ...]:
     if not all(math.isfinite(v) for v in out):
         raise ConfigError(f"{where} must be finite, got {value!r}")
     return out
+
+
+def only_keys(raw: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
+    """ConfigError "<where>: unknown key 'k'; allowed: ..." if ``raw`` has a key not allowed."""
+    allowed = set(allowed)
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed: "
+                          f"{', '.join(sorted(allowed))}")

@@ -4,7 +4,7 @@
 joints was performed by offsetting the axes to match the TCP position measured by the laser
 tracker." A 3-D measurement fixes three joints: the main axes 1-3 are offset by
 
-    Δq_main = J_v,main⁻¹(q) · (x_r − x̄ − J_v,wrist · 0)
+    Δq_main = J_v,main⁻¹(q) · (x_r − x̄)
 
 where ``x̄`` is the tracker's estimate averaged at rest and ``J_v`` the nominal position Jacobian.
 The map is linearised, so it is repeated (``iterations``) with a settle time between, until the

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.errors import ConfigError
-from drivers.tomlfile import read_toml
+from drivers.tomlfile import only_keys, read_toml
 
 #: IlcConfig fields a plan may set (the others follow from the path and the robot).
 ILC_KEYS = ("n_intervals", "n_q", "f_hz", "lam_dot_nominal", "kp", "kd", "t_d", "u_max", "du_max")
@@ -105,7 +105,7 @@ def load_experiment(name_or_file: str | Path) -> Experiment:
 
 def parse_experiment(raw: Mapping[str, Any], *, source: Path | None = None) -> Experiment:
     where = str(source) if source else "plan"
-    _only(raw, {"name", "path", "ilc_table", "ilc", "calibration", "trial"}, where)
+    only_keys(raw, {"name", "path", "ilc_table", "ilc", "calibration", "trial"}, where)
     name = raw.get("name", source.stem if source else "plan")
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: name must be a non-empty string, got {name!r}")
@@ -120,7 +120,7 @@ def parse_experiment(raw: Mapping[str, Any], *, source: Path | None = None) -> E
     ilc = raw.get("ilc", {})
     if not isinstance(ilc, Mapping):
         raise ConfigError(f"{where}: [ilc] must be a table")
-    _only(ilc, set(ILC_KEYS), f"{where}: [ilc]")
+    only_keys(ilc, set(ILC_KEYS), f"{where}: [ilc]")
     trials_raw = raw.get("trial")
     if not isinstance(trials_raw, list) or not trials_raw:
         raise ConfigError(f"{where}: needs at least one [[trial]]")
@@ -132,7 +132,7 @@ def parse_experiment(raw: Mapping[str, Any], *, source: Path | None = None) -> E
 def _trial(raw: Any, where: str) -> Trial:
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{where}: must be a table")
-    _only(raw, {"speed", "learning", "output"}, where)
+    only_keys(raw, {"speed", "learning", "output"}, where)
     if "speed" not in raw:
         raise ConfigError(f"{where}: speed (λ̇, trials/s) is required")
     speed = _positive(raw["speed"], f"{where}: speed", high=1.0)
@@ -147,7 +147,7 @@ def _calibration(raw: Any, where: str) -> Calibration:
     where = f"{where}: [calibration]"
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{where} must be a table")
-    _only(raw, {"enabled", "lam", "settle_s", "average_s", "iterations"}, where)
+    only_keys(raw, {"enabled", "lam", "settle_s", "average_s", "iterations"}, where)
     enabled = raw.get("enabled", True)
     if not isinstance(enabled, bool):
         raise ConfigError(f"{where}: enabled must be true or false, got {enabled!r}")
@@ -174,9 +174,3 @@ def _positive(v: Any, where: str, *, high: float) -> float:
         raise ConfigError(f"{where} must be a number in (0, {high:g}], got {v!r}")
     return float(v)
 
-
-def _only(raw: Mapping[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(raw) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed: "
-                          f"{', '.join(sorted(allowed))}")

@@ -45,7 +45,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from drivers.errors import ConfigError
-from drivers.tomlfile import numbers, read_toml
+from drivers.tomlfile import numbers, only_keys, read_toml
 from hil.model.description import rotation_rpy
 
 _TOP_KEYS = {"name", "closed", "waypoint"}
@@ -232,10 +232,7 @@ def load_path(path: str | FilePath | None = None) -> Path:
 
 def parse_path(raw: Mapping[str, Any], *, where: str = "path") -> Path:
     """Validate an already parsed TOML document (see ``load_path``)."""
-    unknown = sorted(set(raw) - _TOP_KEYS)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed: "
-                          f"{', '.join(sorted(_TOP_KEYS))}")
+    only_keys(raw, _TOP_KEYS, where)
     name = raw.get("name", FilePath(where).stem)
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: name must be a non-empty string")
@@ -250,10 +247,7 @@ def parse_path(raw: Mapping[str, Any], *, where: str = "path") -> Path:
         key = f"{where}: waypoint[{i}]"
         if not isinstance(wp, Mapping):
             raise ConfigError(f"{key} must be a table")
-        extra = sorted(set(wp) - _WAYPOINT_KEYS)
-        if extra:
-            raise ConfigError(f"{key}: unknown key {extra[0]!r}; allowed: "
-                              f"{', '.join(sorted(_WAYPOINT_KEYS))}")
+        only_keys(wp, _WAYPOINT_KEYS, key)
         if "position" not in wp:
             raise ConfigError(f"{key}: missing key 'position'")
         positions.append(numbers(wp["position"], 3, f"{key}.position"))

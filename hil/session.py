@@ -44,7 +44,7 @@ from drivers.tracker.resampler import Estimate, Measurement, Resampler, Resample
 from hil.calibration import CalibrationResult, calibrate
 from hil.control import ComputedTorque
 from hil.demo import embedded_channel
-from hil.experiment import Experiment, load_experiment
+from hil.experiment import Experiment, Trial, load_experiment
 from hil.ilc import IlcConfig, PathIlc, load_table, save_table
 from hil.metrics import TrialResult, orientation_errors, progress_line
 from hil.model.description import load_robot
@@ -119,6 +119,9 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
     options = options or SessionOptions(load_experiment("experiment1"))
     exp = options.experiment
     trials = exp.trials[:options.trials] if options.trials else exp.trials
+    if exp.calibration.enabled and exp.calibration.lam != 0.0:
+        raise ConfigError(f"{exp.source or exp.name}: [calibration] lam other than 0 needs a "
+                          "move to the point: only the start point (lam = 0) is supported")
     robot = load_robot()
     model = NominalModel(robot)
     path = resolve_path(exp.path)
@@ -134,7 +137,7 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
                                               for a in cabinet.axes))
     cabinet = controller_cabinet(cabinet)
     run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say)
-    with _tracker(options) as receiver:
+    with UdpTrackerSource(options.tracker_listen, max_per_read=200) as receiver:
         if options.embedded:
             from sim_target.cabinet import VirtualCabinet
             from sim_target.tracker import UdpSender, VirtualTracker
@@ -173,12 +176,6 @@ def _virtual_tracker_config(seed: int) -> Any:
 
     # time-synchronised with the controller (see the module docstring); one sample per datagram
     return TrackerConfig(samples_per_datagram=1, clock_offset_s=0.0, clock_drift=0.0, seed=seed)
-
-
-@contextmanager
-def _tracker(options: SessionOptions) -> Iterator[UdpTrackerSource]:
-    with UdpTrackerSource(options.tracker_listen, max_per_read=200) as receiver:
-        yield receiver
 
 
 def _truth_of(sim: VirtualCabinet) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
@@ -220,7 +217,7 @@ class _Stop:
 class _Run:
     """One session's state and its cycle."""
 
-    def __init__(self, exp: Experiment, trials: tuple[Any, ...], model: NominalModel, path: Path,
+    def __init__(self, exp: Experiment, trials: tuple[Trial, ...], model: NominalModel, path: Path,
                  plan: Plan, ilc: PathIlc, dt: float, options: SessionOptions,
                  say: Callable[[str], None]) -> None:
         self.exp, self.trials, self.model, self.path, self.plan = exp, trials, model, path, plan
@@ -268,12 +265,11 @@ class _Run:
             with stop.installed():
                 master.configure()
                 master.activate()
-                q0 = self.plan.q_of(0.0)
                 master.enable_all(each_cycle=lambda: master.set_targets(
                     list(self.model.gravity(np.asarray(master.positions())))))
                 self.say(f"session {self.exp.name}: {len(self.trials)} trials on path "
                          f"{self.path.name!r} ({self.plan.intervals} intervals), drives enabled")
-                self._calibrate(q0)
+                self._calibrate()
                 self._trials(stop, started)
         except SafetyStop as exc:
             result.stopped = str(exc)
@@ -286,14 +282,11 @@ class _Run:
             result.wall_s = time.perf_counter() - started
         return result
 
-    def _calibrate(self, q0: np.ndarray) -> None:
+    def _calibrate(self) -> None:
         cal = self.exp.calibration
         if not cal.enabled:
             return
         q_point, x_point = self.plan.q_of(cal.lam), self.path.position(cal.lam)
-        if cal.lam != 0.0:
-            raise ConfigError("calibration.lam other than 0 needs a move to the point: "
-                              "only the start point (lam = 0) is supported")
         res = calibrate(self._hold, self.model, q_point, np.asarray(x_point), cal, self.dt)
         self.offsets = res.offsets
         self.result.calibration = res
@@ -356,7 +349,7 @@ class _Run:
             res.orientation = orientation_errors(np.asarray(self.path.rotation(lam)), r)
         return res
 
-    def _table_meta(self, trial: Any) -> dict[str, Any]:
+    def _table_meta(self, trial: Trial) -> dict[str, Any]:
         return {"path_hash": self.path.digest, "speed": trial.speed,
                 "experiment": self.exp.name, "joints": list(self.names)}
 

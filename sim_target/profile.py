@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.errors import ConfigError
-from drivers.tomlfile import read_toml
+from drivers.tomlfile import only_keys, read_toml
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
 BUILTIN = ("ideal", "rigid", "paper")
@@ -93,12 +93,12 @@ _TOP = {"kind", "seed", "elastic", "integration", "payload", "joints", "transmis
 def parse_profile(raw: Mapping[str, Any], *, name: str, source: Path | None = None,
                   n_joints: int = 6) -> PlantProfile:
     where = str(source) if source else f"profile {name}"
-    _only(raw, _TOP, where)
+    only_keys(raw, _TOP, where)
     kind = raw.get("kind")
     if kind not in ("ideal", "mujoco"):
         raise ConfigError(f"{where}: kind = {kind!r}; allowed: 'ideal', 'mujoco'")
     if kind == "ideal":
-        _only(raw, {"kind"}, where)
+        only_keys(raw, {"kind"}, where)
         return PlantProfile(name, "ideal", source)
     seed = raw.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
@@ -106,7 +106,7 @@ def parse_profile(raw: Mapping[str, Any], *, name: str, source: Path | None = No
     elastic = _bool(raw, "elastic", True, where)
     friction_on = _bool(raw, "friction", True, where)
     integ = _table(raw, "integration", where)
-    _only(integ, {"timestep", "error_update"}, f"{where}: [integration]")
+    only_keys(integ, {"timestep", "error_update"}, f"{where}: [integration]")
     timestep = _positive(integ.get("timestep", 0.25e-3), f"{where}: [integration] timestep")
     update = integ.get("error_update", "cycle")
     if update not in ("cycle", "substep", "off"):
@@ -114,14 +114,14 @@ def parse_profile(raw: Mapping[str, Any], *, name: str, source: Path | None = No
                           "'cycle', 'substep', 'off'")
     joints = _table(raw, "joints", where)
     keys = ("stiffness", "damping", "coulomb", "viscous", "breakaway", "stribeck_velocity")
-    _only(joints, set(keys), f"{where}: [joints]")
+    only_keys(joints, set(keys), f"{where}: [joints]")
     arrays = {k: _array(joints.get(k), n_joints, f"{where}: [joints] {k}",
                         positive=k in ("stiffness", "stribeck_velocity")) for k in keys}
     te = _harmonics(raw.get("transmission_error", {}), n_joints, where)
     kin = _table(raw, "kinematics", where)
-    _only(kin, {"origin_sigma_mm", "offset_sigma_deg"}, f"{where}: [kinematics]")
+    only_keys(kin, {"origin_sigma_mm", "offset_sigma_deg"}, f"{where}: [kinematics]")
     dist = _table(raw, "disturbance", where)
-    _only(dist, {"torque_std", "correlation_time"}, f"{where}: [disturbance]")
+    only_keys(dist, {"torque_std", "correlation_time"}, f"{where}: [disturbance]")
     return PlantProfile(
         name=name, kind="mujoco", source=source, seed=seed, elastic=elastic, timestep=timestep,
         error_update=update, payload=_payload(raw.get("payload"), where),
@@ -136,12 +136,6 @@ def parse_profile(raw: Mapping[str, Any], *, name: str, source: Path | None = No
                                    f"{where}: [disturbance] correlation_time"),
         **arrays)
 
-
-def _only(raw: Mapping[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(raw) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed: "
-                          f"{', '.join(sorted(allowed))}")
 
 
 def _table(raw: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
@@ -191,7 +185,7 @@ def _harmonics(raw: Any, n: int, where: str) -> tuple[tuple[HarmonicSpec, ...], 
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{where}: [transmission_error] must be a table of j1..j{n}")
     names = [f"j{i + 1}" for i in range(n)]
-    _only(raw, set(names), f"{where}: [transmission_error]")
+    only_keys(raw, set(names), f"{where}: [transmission_error]")
     out = []
     for name in names:
         rows = raw.get(name, [])
@@ -211,7 +205,7 @@ def _payload(raw: Any, where: str) -> PayloadSpec | None:
         return None
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{where}: [payload] must be a table")
-    _only(raw, {"mass", "com", "inertia"}, f"{where}: [payload]")
+    only_keys(raw, {"mass", "com", "inertia"}, f"{where}: [payload]")
     com, inertia = raw.get("com", [0.0, 0.0, 0.0]), raw.get("inertia", [0.0] * 6)
     if not isinstance(com, list) or len(com) != 3:
         raise ConfigError(f"{where}: [payload] com must be [x, y, z] in m")

@@ -30,7 +30,7 @@ from typing import Any, cast
 import numpy as np
 
 from drivers.errors import ConfigError
-from drivers.tomlfile import numbers, read_toml
+from drivers.tomlfile import numbers, only_keys, read_toml
 
 Vec3 = tuple[float, float, float]
 #: Inertia tensor components (ixx, ixy, ixz, iyy, iyz, izz) in kg·m²: the matrix elements,
@@ -404,7 +404,7 @@ def load_robot(path: str | Path | None = None) -> RobotDescription:
 def parse_robot(raw: Mapping[str, Any], *, source: Path | None = None) -> RobotDescription:
     """Validate an already parsed TOML document (see ``load_robot``)."""
     where = str(source) if source else "robot"
-    _only(raw, _TOP_KEYS, where)
+    only_keys(raw, _TOP_KEYS, where)
     joints_raw = raw.get("joint")
     if not isinstance(joints_raw, list) or not joints_raw:
         raise ConfigError(f"{where}: needs at least one [[joint]] table")
@@ -491,14 +491,8 @@ def _build(cls: Any, where: str, **kwargs: Any) -> Any:
 def _table(raw: Any, where: str, allowed: set[str]) -> None:
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{where}: must be a table")
-    _only(raw, allowed, where)
+    only_keys(raw, allowed, where)
 
-
-def _only(raw: Mapping[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(raw) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; "
-                          f"allowed: {', '.join(sorted(allowed))}")
 
 
 def _number(raw: Mapping[str, Any], key: str, where: str, default: float | None, *,
