@@ -14,9 +14,14 @@ import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from drivers.cabinet import CabinetConfig, Mode
+from drivers.canopen.bus import open_bus
 from drivers.canopen.master import Master
+
+if TYPE_CHECKING:
+    from sim_target.cabinet import VirtualCabinet
 
 SETTLE_S = 0.3  # s at rest after the move
 
@@ -46,6 +51,16 @@ def embedded_channel(cabinet: CabinetConfig) -> CabinetConfig:
     return replace(cabinet, bus=bus)
 
 
+def embedded_master(cabinet: CabinetConfig, sim: VirtualCabinet, *, lockstep: bool) -> Master:
+    """The master of the embedded cabinet ``sim`` (started with ``threaded=False``): on its own
+    bus instance of the cabinet's channel, serving the cabinet whenever it waits for a frame
+    (``sim_target.served_bus``): one thread, deterministic."""
+    from sim_target.served_bus import ServedBus
+
+    bus = ServedBus(open_bus(cabinet.bus), sim.serve_pending)
+    return Master(cabinet, bus, lockstep=lockstep, owns_bus=True)
+
+
 def run_demo(cabinet: CabinetConfig, *, seconds: float = 2.0, amplitude: float = 0.1,
              embedded: bool = True, realtime: bool = False, reset_faults: bool = False,
              tracker_to: tuple[str, int] | None = None,
@@ -63,10 +78,11 @@ def run_demo(cabinet: CabinetConfig, *, seconds: float = 2.0, amplitude: float =
             tracker, sender = VirtualTracker(TrackerConfig()), UdpSender(tracker_to)
         cabinet_obj = VirtualCabinet(cabinet, clock="sync", tracker=tracker,
                                      tracker_send=sender.send_all if sender else None)
-        cabinet_obj.start()
+        cabinet_obj.start(threaded=False)
         say(f"virtual cabinet: {len(cabinet.axes)} drives on virtual:{cabinet.bus.channel} "
             "(lock-step)")
-    master = Master(cabinet, lockstep=not realtime)
+    master = (Master(cabinet, lockstep=not realtime) if cabinet_obj is None
+              else embedded_master(cabinet, cabinet_obj, lockstep=not realtime))
     try:
         t0 = time.perf_counter()
         master.configure()

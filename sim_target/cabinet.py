@@ -98,6 +98,7 @@ class VirtualCabinet:
         self._start_positions = start_positions
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._powered = False
         self._t0 = 0
         self._virtual_ns = 0
         self.syncs = 0
@@ -114,10 +115,13 @@ class VirtualCabinet:
             queue.SimpleQueue()
 
     # -- lifecycle ------------------------------------------------------------------------------
-    def start(self) -> VirtualCabinet:
-        """Power on every drive (boot-up frames) and start serving the bus."""
-        if self._thread is not None:
+    def start(self, *, threaded: bool = True) -> VirtualCabinet:
+        """Power on every drive (boot-up frames) and start serving the bus: on a thread of its
+        own, or (``threaded=False``) whenever :meth:`serve_pending` is called — by a
+        ``sim_target.served_bus.ServedBus`` on the controller's thread, for instance."""
+        if self._thread is not None or self._powered:
             return self
+        self._powered = True
         self._t0 = time.monotonic_ns()
         for i, drive in enumerate(self.drives):
             if self._start_positions is not None and isinstance(self.plant, IdealPlant):
@@ -129,8 +133,10 @@ class VirtualCabinet:
             if self.clock == "wall":
                 drive.sync_timeout_ns = round(
                     self._sync_timeout_cycles * self.config.bus.cycle_time * 1e9)
-        self._thread = threading.Thread(target=self._run, name="virtual-cabinet", daemon=True)
-        self._thread.start()
+        if threaded:
+            self._thread = threading.Thread(target=self._run, name="virtual-cabinet",
+                                            daemon=True)
+            self._thread.start()
         return self
 
     def shutdown(self, timeout: float = 5.0) -> None:
@@ -171,17 +177,34 @@ class VirtualCabinet:
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
-                msg = self.bus.recv(self._recv_timeout())
-                while not self._injections.empty():
-                    self._injections.get()(self)
-                now = self.now_ns()
-                if msg is not None:
-                    self.handle(msg, now)
-                for drive in self.drives:
-                    drive.tick(self.now_ns())
+                self._serve(self.bus.recv(self._recv_timeout()))
         except Exception as exc:  # keep the reason for the owner; the cabinet stops serving
             self.error = exc
             log.exception("virtual cabinet stopped")
+
+    def serve_pending(self) -> None:
+        """Serve every frame queued on the cabinet's bus, on the caller's thread (a cabinet
+        started with ``threaded=False``). After an internal error it serves nothing more and
+        keeps the reason in :attr:`error`, as the threaded cabinet does."""
+        if self.error is not None or self._stop.is_set():
+            return
+        try:
+            while (msg := self.bus.recv(0.0)) is not None:
+                self._serve(msg)
+            self._serve(None)
+        except Exception as exc:
+            self.error = exc
+            log.exception("virtual cabinet stopped")
+
+    def _serve(self, msg: can.Message | None) -> None:
+        """Pending injections, then the frame (if any), then every drive's timers."""
+        while not self._injections.empty():
+            self._injections.get()(self)
+        now = self.now_ns()
+        if msg is not None:
+            self.handle(msg, now)
+        for drive in self.drives:
+            drive.tick(self.now_ns())
 
     def _recv_timeout(self) -> float:
         if self.clock == "sync":
@@ -215,13 +238,14 @@ class VirtualCabinet:
                 for drive in self.drives:
                     drive.raise_fault(EMCY_PLANT, f"plant diverged: {exc}")
         self.syncs += 1
+        period_ns = round(dt * 1e9)
         if self.clock == "sync":
-            self._virtual_ns += round(dt * 1e9)
+            self._virtual_ns += period_ns
+        state: Callable[[int], AxisState] = self.plant.state
         for i, drive in enumerate(self.drives):
-            s = self.plant.state(i)
-            drive.end_step(AxisState(s.position, s.velocity, s.torque), dt)
+            drive.end_step(state(i), dt)  # the drive copies the values
         if self.tracker is not None and self.plant_error is None:
-            sim_ns = self.syncs * round(dt * 1e9)
+            sim_ns = self.syncs * period_ns
             self.tracker.observe(sim_ns, self.plant.tcp_truth().position)  # type: ignore[attr-defined]
             due = self.tracker.due(sim_ns)
             if due and self._tracker_send is not None:

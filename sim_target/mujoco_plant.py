@@ -108,6 +108,8 @@ class MujocoPlant:
         self._noise_a = math.exp(-cycle_time / profile.disturbance_time)
         self._rng = rng
         self._powered = np.zeros(n, dtype=bool)
+        self._states: list[AxisState] | None = None  # state() of every axis, after a step
+        self._truth: TcpPose | None = None  # tcp_truth() after a step
         self._plant.set_static(np.asarray(start if start is not None else robot.home))
 
     @staticmethod
@@ -144,25 +146,33 @@ class MujocoPlant:
                 self._rng.standard_normal(self.n_axes)
         self._plant.set_brakes(~self._powered, self._brake)
         link = self._dir * self._gear * torque + self._noise
+        self._states, self._truth = None, None
         self._plant.step(link, max(1, round(dt / self.profile.timestep)))
 
     def state(self, axis: int) -> AxisState:
-        """What the drive's encoder and current sensor see (motor side, drive frame)."""
-        scale = self._dir[axis] * self._gear[axis]
-        q = self._plant.motor_position()[axis] - self.zero_offset[axis]
-        v = self._plant.motor_velocity()[axis]
-        return AxisState(scale * q, scale * v, float(self._torque[axis]))
+        """What the drive's encoder and current sensor see (motor side, drive frame); all axes
+        are read at once after a step (six drives ask once each per cycle)."""
+        if self._states is None:
+            scale = self._dir * self._gear
+            q = scale * (self._plant.motor_position() - self.zero_offset)
+            v = scale * self._plant.motor_velocity()
+            self._states = [AxisState(float(a), float(b), float(c))
+                            for a, b, c in zip(q, v, self._torque, strict=True)]
+        return self._states[axis]
 
     # -- ground truth -----------------------------------------------------------------------
     def tcp_truth(self) -> TcpPose:
         """The true TCP pose after the last step (world frame).
 
         ``mj_step`` leaves the kinematics of the state it started from in ``data``; they are
-        recomputed here for the state it ended in (on demand: nothing on the hot path).
+        recomputed here for the state it ended in, once per step (the virtual tracker and a
+        session's figures both ask). The arrays are the caller's own copies.
         """
-        mujoco.mj_kinematics(self.model, self.data)
-        return TcpPose(self.data.site_xpos[self._tcp].copy(),
-                       self.data.site_xmat[self._tcp].reshape(3, 3).copy())
+        if self._truth is None:
+            mujoco.mj_kinematics(self.model, self.data)
+            self._truth = TcpPose(self.data.site_xpos[self._tcp].copy(),
+                                  self.data.site_xmat[self._tcp].reshape(3, 3).copy())
+        return TcpPose(self._truth.position.copy(), self._truth.rotation.copy())
 
     def sensors(self) -> dict[str, np.ndarray]:
         """The plant's MuJoCo sensors by name (values of the state the last substep began

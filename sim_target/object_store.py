@@ -4,6 +4,12 @@ Values start from the EDS defaults. Writes are checked as a drive checks them (C
 type, exact size, the EDS value range, and the PDO rules of §7.5.2.35/36: a PDO's mapping may only
 change while the PDO is disabled (COB-ID bit 31 set) and its count is 0, every entry must exist
 and be mappable, and the mapped length must fit the frame (8 bytes classic, 64 CAN FD).
+
+:attr:`ObjectStore.generation` counts the writes made through the store (SDO, item assignment,
+reset), so that a user can keep values derived from the objects (the drive's gains, limits,
+units) until the next such write instead of reading them every cycle. :attr:`ObjectStore.values`
+is the raw dictionary: the drive writes its per-cycle values (actual values, statusword, RPDO
+setpoints) there directly, without counting.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ class ObjectStore:
         self.dictionary = dictionary
         self.fd = fd
         self.values: dict[ObjectKey, Value] = {}
+        #: writes through the store so far; compare to keep values derived from the objects
+        self.generation = 0
         #: hooks of the drive: a check before a write (raises SdoAbort) and a notice after it
         self.before_write: Callable[[ObjectKey, Value], None] = lambda key, value: None
         self.on_write: Callable[[ObjectKey], None] = lambda key: None
@@ -46,13 +54,15 @@ class ObjectStore:
             if communication_only and not 0x1000 <= key[0] <= 0x1FFF:
                 continue
             self.values[key] = info.default if info.default is not None else 0
+        self.generation += 1
 
     def __getitem__(self, key: ObjectKey) -> Value:
         return self.values[key]
 
     def __setitem__(self, key: ObjectKey, value: Value) -> None:
-        """Set a value from the drive itself (actual values, statusword): no access checks."""
+        """Set a value without access checks (the drive's own: error code, error register)."""
         self.values[key] = value
+        self.generation += 1
 
     def get_int(self, key: ObjectKey) -> int:
         value = self.values[key]
@@ -96,6 +106,7 @@ class ObjectStore:
             self._check_pdo_map(key, value)
         self.before_write(key, value)
         self.values[key] = value
+        self.generation += 1
         self.on_write(key)
 
     # -- PDO rules ----------------------------------------------------------------------------

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 from drivers.canopen.cia402 import Mode
 
+_CSP, _CST = Mode.CSP, Mode.CST  # an enum member lookup costs a function call; once per step
+
 
 @dataclass
 class ServoGains:
@@ -42,10 +44,10 @@ class AxisServo:
                velocity_offset: float, torque_offset: float, position: float,
                velocity: float, torque_limit: float, dt: float) -> float:
         """Motor torque (N·m) for this step. Angles and velocities motor side (rad, rad/s)."""
-        if mode == Mode.CST:
+        if mode == _CST:
             self.reset()
             return max(-torque_limit, min(torque_limit, target + torque_offset))
-        if mode == Mode.CSP:
+        if mode == _CSP:
             command = gains.kp * (target - position) / gear + velocity_offset / gear
         else:  # CSV: target is the velocity (rad/s, motor)
             command = (target + velocity_offset) / gear

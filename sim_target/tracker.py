@@ -44,10 +44,12 @@ outliers, beam breaks, orientation and the network, so enabling drops does not c
 The draws are made per datagram, so the bytes depend on the seed and the observation times only,
 not on how the observations are chunked into calls.
 
-Cost: per sample only the interpolation is Python; noise, σ, outliers, beam breaks and status are
-vectorised per datagram. Measured (1 kHz, 20 per datagram, 1 ms plant steps): about 4 µs median
-per step, 160–230 µs on the step that completes a datagram (building 20 codec samples and
-packing), 9–12 µs mean per sample.
+Cost: the random draws are numpy, one call per stream and datagram; the arithmetic of a sample
+(interpolation, σ, noise, outliers, beam breaks, status) is plain float math on tuples, which for
+3-vectors is many times cheaper than numpy's per-call overhead, and gives the same IEEE results
+(the same operations in the same order: ``x·x + y·y + z·z`` is how numpy sums a row of three).
+Orientation noise (:func:`_perturb`) stays numpy. The session's tracker (one sample per datagram,
+1 ms plant steps) costs about 15 µs per step alone, half of it the draws and the codec.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ import ipaddress
 import math
 import socket
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 
@@ -69,7 +71,11 @@ from drivers.tracker.codec import Datagram, Sample, Status
 
 #: Sequence numbers wrap at this modulus (the codec's field width).
 SEQUENCE_MODULUS: int = 2**32  # the codec's u32 sequence field
-_IDENTITY_Q = np.array([1.0, 0.0, 0.0, 0.0])
+_VALID, _BEAM_BROKEN = int(Status.VALID), int(Status.BEAM_BROKEN)
+_ORIENTATION_VALID = int(Status.ORIENTATION_VALID)
+_IDENTITY_Q = (1.0, 0.0, 0.0, 0.0)
+
+Vec3 = tuple[float, float, float]
 
 
 def _require(ok: bool, key: str, allowed: str, value: object) -> None:
@@ -224,17 +230,18 @@ class VirtualTracker:
         self._period_ns = round(1e9 / config.rate_hz)
         self._offset_ns = round(config.clock_offset_s * 1e9)
         self._scale = 1.0 + config.clock_drift
-        self._tracker_pos = np.asarray(config.tracker_position_m, dtype=float)
+        tx, ty, tz = (float(v) for v in config.tracker_position_m)
+        self._tracker_pos = (tx, ty, tz)
         self._latency_ns = config.latency_s * 1e9
         self._jitter_ns = config.jitter_s * 1e9
-        # Batch buffers, filled one row per sample.
-        self._buf_sim = np.zeros(k)
-        self._buf_tau = np.zeros(k, dtype=np.int64)
-        self._buf_pos = np.zeros((k, 3))
-        self._buf_q = np.zeros((k, 4))
+        # Batch buffers, filled one row per sample: sim ns, tracker ns, truth (m), quaternion.
+        self._buf_sim = [0.0] * k
+        self._buf_tau = [0] * k
+        self._buf_pos: list[Vec3] = [(0.0, 0.0, 0.0)] * k
+        self._buf_q: list[tuple[float, ...]] = [_IDENTITY_Q] * k
         self._n = 0
         self._next_tau: int | None = None
-        self._prev: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._prev: tuple[int, Vec3, tuple[float, ...]] | None = None
         self._sample_index = 0
         self._sequence = config.first_sequence
         self._last_deliver_ns = -(2**62)
@@ -265,8 +272,10 @@ class VirtualTracker:
         Generates every tracker sample measured in ``(previous observation, sim_ns]``, the truth
         interpolated linearly between the two observations. Observations must not go back.
         """
-        p = np.asarray(position, dtype=float)
-        q = _IDENTITY_Q if orientation is None else np.asarray(orientation, dtype=float)
+        x, y, z = np.asarray(position, dtype=float).tolist()
+        p = (x, y, z)
+        q = (_IDENTITY_Q if orientation is None
+             else tuple(np.asarray(orientation, dtype=float).tolist()))
         prev = self._prev
         if prev is None:
             # First sample: the first tick of the tracker grid at or after this instant.
@@ -276,9 +285,10 @@ class VirtualTracker:
         elif sim_ns < prev[0]:
             raise TrackerError(f"observation at {sim_ns} ns is before the previous one "
                                f"({prev[0]} ns)")
-        t0, p0, _ = prev
+        t0, (x0, y0, z0), _ = prev
         span = sim_ns - t0
-        slope = (p - p0) / span if span > 0 else None  # m/ns, once per observation
+        if span > 0:  # m/ns, once per observation
+            sx, sy, sz = (x - x0) / span, (y - y0) / span, (z - z0) / span
         tau = self._next_tau
         assert tau is not None
         t = self.sim_time_ns(tau)
@@ -286,7 +296,11 @@ class VirtualTracker:
             row = self._n
             self._buf_sim[row] = t
             self._buf_tau[row] = tau
-            self._buf_pos[row] = p if slope is None else p0 + slope * (t - t0)
+            if span > 0:
+                dt = t - t0
+                self._buf_pos[row] = (x0 + sx * dt, y0 + sy * dt, z0 + sz * dt)
+            else:
+                self._buf_pos[row] = p
             self._buf_q[row] = q
             self._n = row + 1
             if self._n == self._k:
@@ -328,71 +342,89 @@ class VirtualTracker:
         return np.concatenate(sims), np.concatenate(taus), np.concatenate(poss)
 
     # ---------------------------------------------------------------- batch
-    def _beam_broken(self, t: np.ndarray) -> np.ndarray:
-        """Mask ``(k,)`` of the sample sim times ``t`` (ns) that fall inside a beam break."""
+    def _beam_broken(self, t: list[float]) -> list[bool]:
+        """Which of the sample sim times ``t`` (ns, ``k``) fall inside a beam break."""
         cfg = self.config
-        end = float(t[-1])
+        end = t[-1]
         while self._random_break_next <= end:
             start = self._random_break_next
             stop = start + self._rng_beam.exponential(cfg.beam_break_mean_s * 1e9)
             self._breaks.append((start, stop))
             self._random_break_next = stop + self._rng_beam.exponential(
                 1e9 / cfg.beam_break_rate_hz)
-        mask = np.zeros(t.shape, dtype=bool)
-        first = float(t[0])
+        mask = [False] * len(t)
+        first = t[0]
         keep: list[tuple[float, float]] = []
         for start, stop in self._breaks:
             if stop > first:
                 keep.append((start, stop))
-                mask |= (t >= start) & (t < stop)
+                mask = [m or start <= ti < stop for m, ti in zip(mask, t, strict=True)]
         self._breaks = keep
         return mask
 
     def _emit(self) -> None:
         cfg, k = self.config, self._k
         self._n = 0
-        truth = self._buf_pos
-        dist = np.sqrt(((truth - self._tracker_pos) ** 2).sum(axis=1))
-        sigma = cfg.noise_floor_m + cfg.noise_per_m * dist
-        meas = truth + self._rng_noise.standard_normal((k, 3)) * sigma[:, None]
-        outlier = self._rng_outlier.random(k) < cfg.outlier_probability
-        direction = self._rng_outlier.standard_normal((k, 3))
-        if outlier.any():
-            d = direction[outlier]
-            meas[outlier] += cfg.outlier_magnitude_m * d / np.linalg.norm(d, axis=1)[:, None]
+        tx, ty, tz = self._tracker_pos
+        floor, per_m, magnitude = cfg.noise_floor_m, cfg.noise_per_m, cfg.outlier_magnitude_m
+        # the draws of shape (k, 3), flat: the same numbers, a cheaper call
+        noise = _triples(self._rng_noise.standard_normal(3 * k).tolist())
+        if cfg.outlier_probability > 0:
+            outlier = [r < cfg.outlier_probability
+                       for r in self._rng_outlier.random(k).tolist()]
+            direction = _triples(self._rng_outlier.standard_normal(3 * k).tolist())
+        else:  # never an outlier: the outlier stream is never seen, no need to draw it
+            outlier, direction = [False] * k, _triples([0.0] * (3 * k))
         broken = self._beam_broken(self._buf_sim)
-        meas[broken] = 0.0
-        sigma = np.where(broken, 0.0, sigma)
-        status = np.where(broken, int(Status.BEAM_BROKEN), int(Status.VALID))
-        index = self._sample_index + np.arange(k)
+        meas: list[Vec3] = []
+        sigmas: list[float] = []
+        status: list[int] = []
+        outliers = 0
+        for (x, y, z), (nx, ny, nz), is_outlier, (ox, oy, oz), is_broken in zip(
+                self._buf_pos, noise, outlier, direction, broken, strict=True):
+            if is_broken:
+                meas.append((0.0, 0.0, 0.0))
+                sigmas.append(0.0)
+                status.append(_BEAM_BROKEN)
+                continue
+            dx, dy, dz = x - tx, y - ty, z - tz
+            sigma = floor + per_m * math.sqrt(dx * dx + dy * dy + dz * dz)
+            mx, my, mz = x + nx * sigma, y + ny * sigma, z + nz * sigma
+            if is_outlier:
+                norm = math.sqrt(ox * ox + oy * oy + oz * oz)
+                mx += magnitude * ox / norm
+                my += magnitude * oy / norm
+                mz += magnitude * oz / norm
+                outliers += 1
+            meas.append((mx, my, mz))
+            sigmas.append(sigma)
+            status.append(_VALID)
+        index = self._sample_index
         self._sample_index += k
         quats: list[tuple[float, float, float, float] | None] = [None] * k
         q_sigma: list[float | None] = [None] * k
         if cfg.orientation_every:
             # Every sample carries a quaternion (the codec's rule); only fresh ones are valid,
             # the others repeat the last fresh one (the unit one before the first).
-            fresh = (index % cfg.orientation_every == 0) & ~broken
-            noise = self._rng_orient.standard_normal((k, 3)) * cfg.orientation_sigma_rad
+            noise_q = self._rng_orient.standard_normal((k, 3)) * cfg.orientation_sigma_rad
             q_sigma = [cfg.orientation_sigma_rad] * k
             last = self._last_q
             for r in range(k):
-                if fresh[r]:
-                    last = _perturb(self._buf_q[r], noise[r])
-                    status[r] |= int(Status.ORIENTATION_VALID)
+                if (index + r) % cfg.orientation_every == 0 and not broken[r]:
+                    last = _perturb(self._buf_q[r], noise_q[r])
+                    status[r] |= _ORIENTATION_VALID
                 quats[r] = last
             self._last_q = last
         c = self.counters
         c.samples += k
-        c.outliers += int((outlier & ~broken).sum())
-        c.beam_broken_samples += int(broken.sum())
+        c.outliers += outliers
+        c.beam_broken_samples += sum(broken)
         if self._record:
-            self._truth_log.append((self._buf_sim.copy(), self._buf_tau.copy(), truth.copy()))
-        m_list, s_list, taus, st = (meas.tolist(), sigma.tolist(), self._buf_tau.tolist(),
-                                    status.tolist())
-        samples = tuple(
-            Sample(taus[i], st[i], (m[0], m[1], m[2]), (s_list[i],) * 3, quats[i],
-                   q_sigma[i])
-            for i, m in enumerate(m_list))
+            self._truth_log.append((np.array(self._buf_sim), np.array(self._buf_tau, np.int64),
+                                    np.array(self._buf_pos)))
+        taus = self._buf_tau
+        samples = tuple(Sample(taus[i], status[i], meas[i], (sigmas[i],) * 3, quats[i],
+                               q_sigma[i]) for i in range(k))
         sequence = self._sequence
         self._sequence = (sequence + 1) % SEQUENCE_MODULUS
         c.datagrams += 1
@@ -401,7 +433,7 @@ class VirtualTracker:
         if lost:
             c.dropped += 1
             return
-        measured = math.ceil(float(self._buf_sim[-1]))
+        measured = math.ceil(self._buf_sim[-1])
         deliver = max(measured + round(self._latency_ns + jitter), measured)
         payload = codec.pack(Datagram(cfg.sender_id, sequence, samples))
         if cfg.allow_reorder:
@@ -414,7 +446,13 @@ class VirtualTracker:
             self._fifo.append(Delivery(deliver, measured, sequence, payload))
 
 
-def _perturb(q: np.ndarray, rotvec: np.ndarray) -> tuple[float, float, float, float]:
+def _triples(flat: list[float]) -> Iterator[Vec3]:
+    """``(x, y, z)`` rows of a flat list (an array of shape ``(n, 3)`` in C order)."""
+    it = iter(flat)
+    return zip(it, it, it, strict=True)
+
+
+def _perturb(q: Sequence[float], rotvec: np.ndarray) -> tuple[float, float, float, float]:
     """``q ⊗ exp(rotvec/2)``: unit quaternion ``(w, x, y, z)`` turned by a small rotation (rad)."""
     angle = float(np.linalg.norm(rotvec))
     half = 0.5 * angle

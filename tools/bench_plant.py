@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import math
 import platform
 import statistics
@@ -78,6 +77,7 @@ from tests.test_elastic import (
     run_move,
     sine_move,
 )
+from tools.benchkit import add_options, finish, percentile
 
 GOAL_US = 100.0
 Params = dict[str, ElasticJoint]
@@ -163,13 +163,6 @@ def _plant(update: ErrorUpdate = ErrorUpdate.CYCLE, noslip: int = 2,
            payload: float = 7.0, timestep: float = 0.25e-3) -> ElasticPlant:
     options = PlantOptions(error_update=update, noslip_iterations=noslip, timestep=timestep)
     return cls.from_spec(racer_like_spec(payload), params or racer_like_params(), options)
-
-
-def percentile(values: list[int], q: float) -> float:
-    """Nearest-rank percentile (q in 0..100)."""
-    ordered = sorted(values)
-    rank = max(1, min(len(ordered), round(q / 100.0 * len(ordered) + 0.5)))
-    return float(ordered[rank - 1])
 
 
 def cost(cycles: int, warmup: int, block: int) -> dict[str, Any]:
@@ -309,12 +302,8 @@ def print_report(r: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cycles", type=int, default=5000, help="measured cycles per variant")
-    ap.add_argument("--warmup", type=int, default=300)
-    ap.add_argument("--block", type=int, default=250)
+    add_options(ap, 5000)
     ap.add_argument("--cost-only", action="store_true", help="skip accuracy, stability, creep")
-    ap.add_argument("--json", action="store_true")
-    ap.add_argument("--check", action="store_true", help="exit 1 if the goal is missed")
     args = ap.parse_args(argv)
     started = time.perf_counter()
     report: dict[str, Any] = {"python": platform.python_version(),
@@ -326,11 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         report["stability"] = stability()
         report["creep"] = creep()
     report["elapsed_s"] = round(time.perf_counter() - started, 1)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print_report(report)
-    return 0 if report["cost"]["goal_met"] or not args.check else 1
+    return finish(report, args, print_report, report["cost"]["goal_met"])
 
 
 if __name__ == "__main__":

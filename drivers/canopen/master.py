@@ -83,11 +83,13 @@ class Master:
     """Drives one cabinet over one python-can bus."""
 
     def __init__(self, cabinet: CabinetConfig, bus: can.BusABC | None = None, *,
-                 lockstep: bool = True) -> None:
+                 lockstep: bool = True, owns_bus: bool | None = None) -> None:
+        """``bus``: None opens the cabinet's [bus] at :meth:`configure`; a given bus is closed
+        by :meth:`shutdown` only with ``owns_bus=True``."""
         self.cabinet = cabinet
         self.axes: tuple[AxisConfig, ...] = cabinet.axes
         self._bus = bus
-        self._owns_bus = bus is None
+        self._owns_bus = bus is None if owns_bus is None else owns_bus
         period = cabinet.bus.cycle_time_ns
         self.clock: LockstepClock | PacedClock = (LockstepClock(period) if lockstep
                                                    else PacedClock(period))
