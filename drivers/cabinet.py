@@ -14,7 +14,7 @@ Example (see ``hil/cabinets/sim.toml`` for a full one)::
     fd = true
     data_bitrate = 5_000_000   # bit/s, CAN FD data phase
     cycle_time = 0.001         # s, SYNC period
-    rpdo_layout = "shared"     # "shared": one multi-axis RPDO frame; "per-axis"
+    rpdo_layout = "shared"     # "shared": RPDO n of all axes on one frame; "per-axis"
 
     [defaults]                 # applied to every [[axis]] that does not set the key
     mode = "csp"               # csp | csv | cst
@@ -41,7 +41,11 @@ from drivers.errors import ConfigError
 from drivers.tomlfile import only_keys, read_toml
 
 BUILTIN_EDS = "builtin:hil_virtual_drive"
-SHARED_RPDO_COB_ID = 0x200  # RPDO1 "of node 0": free in the predefined connection set
+
+
+def shared_rpdo_cob_id(number: int) -> int:
+    """COB-ID of shared RPDO ``number`` (1..4): 0x200, 0x300, 0x400, 0x500, RPDOn "of node 0"."""
+    return cob.rpdo(number, 0)
 
 
 #: The cyclic synchronous modes a cabinet axis may run in (0x6060).

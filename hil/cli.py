@@ -142,7 +142,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         table_in=Path(args.ilc_table) if args.ilc_table else None,
         table_out=Path(args.table_out) if args.table_out else None, trials=args.trials,
         embedded=not args.external, tracker_listen=(listen[0], listen[1] or 0),
-        realtime=args.realtime)
+        realtime=args.realtime, placement=args.placement)
     result = run_session(cabinet, options, say=lambda s: print(s, flush=True))
     if result.trials:
         print(format_table(result.trials))
@@ -297,6 +297,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="pace SYNC on the wall clock with absolute deadlines and count "
                         "overruns (default: lock-step, as fast as the CPU allows)")
+    p.add_argument("--placement", choices=("controller", "drive"), default="controller",
+                   help="where the cascade (4)-(9) is closed: 'controller' (drives in CST, "
+                        "Fig. 2 of the paper; default) or 'drive' (drives in CSP with velocity "
+                        "and torque offsets, the ILC shifts the setpoint to q_r + u)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sim-target", help="run a virtual drive cabinet on a CAN bus",

@@ -71,7 +71,11 @@ class ComputedTorque:
         qd_c = self._kp * (e if u is None else e + u)
         v = (qd_r - qd) + qd_c
         self._integral += v * self.dt
-        tau = self.model.rnea(q, qd, qdd_r) + self._kiv * self._integral + self._kpv * v
+        return self.feedforward(q, qd, qd_r, qdd_r) + self._kiv * self._integral + self._kpv * v
+
+    def feedforward(self, q: Array, qd: Array, qd_r: Array, qdd_r: Array) -> Array:
+        """τ_m + τ̃_f of (5)–(6): the torque offset a drive closing (7)–(9) itself is sent."""
+        tau = self.model.rnea(q, qd, qdd_r)
         if self._friction:
             tau = tau + self.model.friction_feedforward(qd_r)
         return np.asarray(tau)

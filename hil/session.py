@@ -1,8 +1,17 @@
 """A learning session: the path, the cascade and the online path ILC over the fieldbus, trial
 after trial, against the embedded virtual cabinet with its tracker (or a real cabinet).
 
-Placement ``controller`` (Fig. 2 of the paper): the drives run in CST, the controller closes the
-cascade (4)–(9) on the motor encoders and adds the ILC's joint correction ``u`` of (9). The ILC
+Two placements of the cascade (4)–(9), ``SessionOptions.placement``:
+- ``controller`` (Fig. 2 of the paper): the drives run in CST, the controller closes the cascade
+  on the motor encoders and adds the ILC's joint correction ``u`` to the P loop (9);
+- ``drive``: the drives run in CSP and close the P and PI loops themselves (Table I gains in
+  0x2010, ``sim_target/servo.py`` for the virtual ones); the controller sends the setpoint
+  q_r + u, the velocity offset q̇_r (0x60B1) and the torque offset τ_m + τ̃_f of (5)–(6) (0x60B2)
+  on two shared RPDOs (12 bytes per axis do not fit one 64-byte CAN FD frame). The drive's
+  velocity loop then sees q̇_r + K_p(q_r + u − q) − q̇ = ė_q + q̇_c: the same law, closed at the
+  drive on the encoder of that SYNC.
+
+The ILC
 learns from the tracker: the position error ``e = x_r − x̂`` of the resampler's estimate at the
 cycle, mapped to the main axes with the position Jacobian (12), the wrist axes from the encoders
 (17). Before trial 0 the static joint-offset calibration of Sec. V (``hil/calibration.py``).
@@ -33,17 +42,25 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.cabinet import CabinetConfig
+from drivers.canopen.busload import check_budget
 from drivers.canopen.cia402 import Mode
 from drivers.canopen.drive_proxy import ProxyStatus
 from drivers.canopen.master import Master
-from drivers.canopen.objects import CONTROLWORD, TARGET_TORQUE
+from drivers.canopen.objects import (
+    CONTROLWORD,
+    TARGET_POSITION,
+    TARGET_TORQUE,
+    TORQUE_OFFSET,
+    VELOCITY_OFFSET,
+    ObjectKey,
+)
 from drivers.errors import ConfigError, HilError
 from drivers.tracker.codec import Status
 from drivers.tracker.receiver import UdpTrackerSource
 from drivers.tracker.resampler import Estimate, Measurement, Resampler, ResamplerConfig
 from hil.calibration import CalibrationResult, calibrate
 from hil.control import ComputedTorque
-from hil.demo import embedded_channel
+from hil.demo import embedded_channel, embedded_master
 from hil.experiment import Experiment, Trial, load_experiment
 from hil.ilc import IlcConfig, PathIlc, load_table, save_table
 from hil.metrics import TrialResult, orientation_errors, progress_line
@@ -74,6 +91,7 @@ class SessionOptions:
             on the cabinet file's bus and a tracker streaming to ``tracker_listen``.
         tracker_listen: (host, port) the tracker receiver binds to (external sessions).
         realtime: pace SYNC on the wall clock (absolute deadlines, overruns counted).
+        placement: where the cascade is closed, ``controller`` (CST) or ``drive`` (CSP).
     """
 
     experiment: Experiment
@@ -85,6 +103,11 @@ class SessionOptions:
     embedded: bool = True
     tracker_listen: tuple[str, int] = ("127.0.0.1", 0)
     realtime: bool = False
+    placement: str = "controller"
+
+
+#: Where the cascade is closed (see the module docstring).
+PLACEMENTS = ("controller", "drive")
 
 
 @dataclass
@@ -101,11 +124,20 @@ class SessionResult:
     overruns: int = 0
 
 
-def controller_cabinet(cabinet: CabinetConfig) -> CabinetConfig:
-    """The cabinet with every axis in CST and the shared RPDO carrying target torques."""
-    axes = tuple(replace(a, mode=Mode.CST, rpdos=((CONTROLWORD, TARGET_TORQUE),))
-                 for a in cabinet.axes)
-    return replace(cabinet, axes=axes)
+def placed_cabinet(cabinet: CabinetConfig, placement: str) -> CabinetConfig:
+    """The cabinet for a placement: every axis in CST with RPDO1 carrying target torques
+    (``controller``), or in CSP with RPDO1 = controlword, target position and torque offset and
+    RPDO2 = velocity offset (``drive``)."""
+    rpdos: tuple[tuple[ObjectKey, ...], ...]
+    if placement == "controller":
+        mode, rpdos = Mode.CST, ((CONTROLWORD, TARGET_TORQUE),)
+    elif placement == "drive":
+        mode, rpdos = Mode.CSP, ((CONTROLWORD, TARGET_POSITION, TORQUE_OFFSET),
+                                 (VELOCITY_OFFSET,))
+    else:
+        raise ConfigError(f"placement {placement!r}; allowed: {', '.join(PLACEMENTS)}")
+    return replace(cabinet, axes=tuple(replace(a, mode=mode, rpdos=rpdos)
+                                       for a in cabinet.axes))
 
 
 def resolve_path(name: str) -> Path:
@@ -135,7 +167,8 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
     if options.profile is not None:
         cabinet = replace(cabinet, axes=tuple(replace(a, plant=options.profile)
                                               for a in cabinet.axes))
-    cabinet = controller_cabinet(cabinet)
+    cabinet = placed_cabinet(cabinet, options.placement)
+    check_budget(cabinet.budget())  # the placement's PDOs, before anything is sent
     run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say)
     with UdpTrackerSource(options.tracker_listen, max_per_read=200) as receiver:
         if options.embedded:
@@ -147,10 +180,11 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
             with UdpSender(receiver.address) as sender:
                 sim = VirtualCabinet(cabinet, clock="sync", start_positions=list(plan.q_of(0.0)),
                                      tracker=VirtualTracker(tracker_config),
-                                     tracker_send=sender.send_all).start()
+                                     tracker_send=sender.send_all).start(threaded=False)
                 try:
                     latency = tracker_config.latency_s - tracker_config.jitter_s
-                    return run.execute(Master(cabinet, lockstep=not options.realtime), receiver,
+                    master = embedded_master(cabinet, sim, lockstep=not options.realtime)
+                    return run.execute(master, receiver,
                                        Resampler(ResamplerConfig(nominal_latency_s=latency,
                                                                  clock="synchronized")),
                                        _truth_of(sim))
@@ -245,8 +279,23 @@ class _Run:
     def _command(self, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, qd_r: np.ndarray,
                  qdd_r: np.ndarray, u: np.ndarray | None) -> None:
         self.supervisor.check_state(q, q_ref, self.master.clock.now_ns() * 1e-9, self.names)
-        self.master.set_targets(list(self.controller.torque(q, qd, q_ref, qd_r, qdd_r, u)))
+        if self.options.placement == "drive":
+            self.master.set_targets(list(q_ref if u is None else q_ref + u))
+            self.master.set_feedforward(
+                velocities=list(qd_r),
+                torques=list(self.controller.feedforward(q, qd, qd_r, qdd_r)))
+        else:
+            self.master.set_targets(list(self.controller.torque(q, qd, q_ref, qd_r, qdd_r, u)))
         self.master.send()
+
+    def _hold_where_enabled(self) -> None:
+        """While the drives enable: hold each axis where it is against gravity."""
+        q = np.asarray(self.master.positions())
+        if self.options.placement == "drive":
+            self.master.set_targets(list(q))
+            self.master.set_feedforward(torques=list(self.model.gravity(q)))
+        else:
+            self.master.set_targets(list(self.model.gravity(q)))
 
     def _hold(self, q_ref: np.ndarray) -> np.ndarray | None:
         q, qd, est = self._measure()
@@ -265,10 +314,11 @@ class _Run:
             with stop.installed():
                 master.configure()
                 master.activate()
-                master.enable_all(each_cycle=lambda: master.set_targets(
-                    list(self.model.gravity(np.asarray(master.positions())))))
+                master.enable_all(each_cycle=self._hold_where_enabled)
+                mode = self.master.axes[0].mode.name
                 self.say(f"session {self.exp.name}: {len(self.trials)} trials on path "
-                         f"{self.path.name!r} ({self.plan.intervals} intervals), drives enabled")
+                         f"{self.path.name!r} ({self.plan.intervals} intervals), drives enabled "
+                         f"in {mode} (cascade closed in the {self.options.placement})")
                 self._calibrate()
                 self._trials(stop, started)
         except SafetyStop as exc:
@@ -301,7 +351,8 @@ class _Run:
                                               self.model, self.dt)
         timing = make_timing([t.speed for t in trials])
         results = self.result.trials
-        ilc.learning, ilc.output = trials[0].learning, trials[0].output
+        ilc.learning = trials[0].learning
+        lead = ilc.config.t_d
         trial, rec = 0, _Recorder()
         stopping = False
         while True:
@@ -324,7 +375,7 @@ class _Run:
                 if sample.done:
                     return
                 trial, rec = sample.trial, _Recorder()
-                ilc.learning, ilc.output = trials[trial].learning, trials[trial].output
+                ilc.learning = trials[trial].learning
             q_r, qd_r, qdd_r = plan.reference(sample.lam, sample.lam_d, sample.lam_dd)
             q_ref = q_r + self.offsets
             if self.truth is not None:  # the pose of this cycle against this cycle's reference
@@ -336,7 +387,15 @@ class _Run:
                 x_r = np.asarray(path.position(sample.lam))
                 e_q[:3] = np.linalg.solve(jv[:, :3], (x_r - estimate.position)
                                           - jv[:, 3:] @ e_q[3:])
-            u = ilc.step(sample.lam, sample.lam_d, e_q, qd_r - qd, estimate.valid, dt)
+            # no learning while the robot starts from or comes to rest: later trials pass
+            # these intervals at speed, where the error of a start (stiction, the ramp's
+            # accelerations) does not repeat
+            learn = estimate.valid and not sample.from_rest
+            # the output is read t_d ahead (Algorithm 1's lead): so is its on/off, so that a
+            # trial that switches it on starts with its correction in place
+            ahead = trial + 1 < len(trials) and sample.lam + sample.lam_d * lead >= 1.0
+            ilc.output = trials[trial + 1 if ahead else trial].output
+            u = ilc.step(sample.lam, sample.lam_d, e_q, qd_r - qd, learn, dt)
             self._command(q, qd, q_ref, qd_r, qdd_r, u)
 
     def _finish(self, index: int, rec: _Recorder, *, complete: bool) -> TrialResult:

@@ -74,7 +74,8 @@ class TimingConfig:
 @dataclass(frozen=True)
 class TimingSample:
     """λ at one cycle: ``trial`` index, ``lam`` ∈ [0, 1], ``lam_d`` (1/s), ``lam_dd`` (1/s²),
-    ``time_ns`` of the sample; ``done`` once the plan (or a stop) has come to rest."""
+    ``time_ns`` of the sample; ``done`` once the plan (or a stop) has come to rest;
+    ``from_rest`` in a ramp that starts or ends at rest (the start, the final stop, a stop)."""
 
     trial: int
     lam: float
@@ -82,6 +83,7 @@ class TimingSample:
     lam_dd: float
     time_ns: int
     done: bool
+    from_rest: bool = False
 
 
 @dataclass(frozen=True)
@@ -172,8 +174,10 @@ class Timing:
             p = float(self.trials)  # the plan ends exactly at λ = 1 of the last trial
         trial = min(max(math.floor(p), 0), self.trials - 1)
         lam = min(max(p - trial, 0.0), 1.0)
+        seg = self._segment
+        from_rest = seg.ramp and (seg.v0 == 0.0 or seg.v1 == 0.0)
         return TimingSample(trial=trial, lam=lam, lam_d=v, lam_dd=a, time_ns=time_ns,
-                            done=done)
+                            done=done, from_rest=from_rest)
 
 
 def make_timing(speeds: Sequence[float], *, ramp_s: float = DEFAULT_RAMP_S,

@@ -132,3 +132,25 @@ def test_commissioning_maps_pdos_in_the_cia301_order() -> None:
     for needed in [(0x60C2, 1), (0x60C2, 2), (0x1006, 0), (0x1017, 0), (0x1016, 1),
                    (0x6065, 0), (0x6066, 0), (0x607D, 1), (0x607D, 2), (0x605A, 0)]:
         assert needed in keys
+
+
+def test_drive_placement_puts_the_velocity_offset_on_a_second_shared_rpdo() -> None:
+    """CSP with velocity and torque offsets: 12 bytes x 6 axes do not fit one 64-byte frame."""
+    from drivers.canopen.layout import master_codecs
+    from hil.cli import builtin_cabinet
+    from hil.session import placed_cabinet
+
+    builtin = load_cabinet(builtin_cabinet())
+    cabinet = placed_cabinet(builtin, "drive")
+    tx, _ = master_codecs(cabinet)
+    assert [(c.cob_id, c.wire_len) for c in tx] == [(0x200, 48), (0x300, 24)]
+    plan = [w for w in commissioning_plan(cabinet, axis_layouts(cabinet)) if w.node_id == 3]
+    mapping2 = [w.value for w in plan if w.index == 0x1601 and w.subindex > 0]
+    # dummies (UNSIGNED32, 0x0007) over axes 1-2 and 4-6, its own 0x60B1 third
+    assert mapping2 == [0x00070020] * 2 + [0x60B10020] + [0x00070020] * 3
+    assert (0x1401, 1, 0x300) in [(w.index, w.subindex, w.value) for w in plan]
+    budget = cabinet.budget()
+    assert 0.60 < budget.load <= cabinet.bus.load_limit  # over the default, within the file's
+    assert placed_cabinet(builtin, "controller").budget().load < 0.60
+    with pytest.raises(ConfigError, match="placement 'drives'; allowed: controller, drive"):
+        placed_cabinet(builtin, "drives")

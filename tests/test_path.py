@@ -69,6 +69,25 @@ def test_path_is_c2(path: Path, lam0: float) -> None:
     assert np.linalg.norm(pin.log3(r0 @ r1.T)) < 1e-7
 
 
+def test_jerk_and_snap_are_continuous_at_the_knots(path: Path) -> None:
+    """The knot derivatives come from a quintic spline: the third derivative is continuous at
+    every knot and across the wrap, the fourth everywhere but at the reversing points (where a
+    zero first derivative is imposed instead)."""
+    eps = 1e-9
+    knots = path.knots
+    cusp = np.isin(np.arange(knots.size), [round(r * knots.size) for r in path.reversals])
+    for order in (3, 4):
+        jump = np.linalg.norm(path.derivative(knots - eps, order)
+                              - path.derivative(knots + eps, order), axis=1)
+        scale = np.abs(path.derivative(knots, order)).max()
+        assert (jump[~cusp] < 1e-6 * scale).all(), (order, jump)
+        if order == 4:
+            assert (jump[cusp] > 1e-3 * scale).all()  # C³ only where the motion reverses
+    lam = np.linspace(0.0, 1.0, 100_001)
+    acc = np.linalg.norm(path.derivative(lam, 2), axis=1)
+    assert acc.max() < 1.5 * np.percentile(acc, 99)  # no spikes at the knots
+
+
 def test_default_path_has_three_reversing_points_one_along_gravity(path: Path) -> None:
     found = reversing_points(path)
     assert len(found) == 3
@@ -218,6 +237,20 @@ def test_timing_runs_trials_back_to_back_with_c2_ramps() -> None:
         assert samples[i].lam < 0.01 and samples[i - 1].lam > 0.99 and samples[i].lam_d > 0.09
     by_trial = {k: max(s.lam_d for s in samples if s.trial == k) for k in range(7)}
     assert by_trial[2] == pytest.approx(0.1) and by_trial[4] == pytest.approx(0.12)
+
+
+def test_timing_marks_the_ramps_from_and_to_rest() -> None:
+    samples = run([0.1, 0.12])
+    flag = np.array([s.from_rest for s in samples])
+    v = np.array([s.lam_d for s in samples])
+    # the start ramp (first second) and the final stop (last second) only; not the 0.1 → 0.12
+    # speed change at the trial boundary, nor the cruise
+    assert flag[:1000].all() and flag[-1001:-1].all()
+    assert not flag[1000:-1001].any()
+    assert np.ptp(v[1000:-1001]) == pytest.approx(0.02)  # the speed change lies in between
+    stopped = run([0.1, 0.1], stop_after=3500)
+    assert [s.from_rest for s in stopped[3500:-1]] == [True] * (len(stopped) - 3501)
+    assert not any(s.from_rest for s in stopped[1000:3500])
 
 
 def test_timing_stop_request_ramps_down() -> None:

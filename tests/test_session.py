@@ -95,3 +95,29 @@ def test_bad_tables_are_refused_before_anything_moves(tmp_path: Path) -> None:
                     say=lambda s: None)
     with pytest.raises(ConfigError, match="needs a learned table"):
         run_session(cabinet, SessionOptions(load_experiment("experiment2")), say=lambda s: None)
+
+
+#: two trials as PLAN, the second one on the table of the first (no learning)
+DRIVE_PLAN = PLAN.replace('"two-fast"', '"drive-placement"') + "learning = false\n"
+
+
+def test_drive_placement_end_to_end(tmp_path: Path) -> None:
+    """Drives in CSP close the cascade; the ILC shifts their setpoint. Trial 0 learns (not
+    during its start from rest), trial 1 runs the table as feedforward."""
+    (tmp_path / "plan.toml").write_text(DRIVE_PLAN)
+    table = tmp_path / "table.npz"
+    lines: list[str] = []
+    options = SessionOptions(load_experiment(tmp_path / "plan.toml"), table_out=table,
+                             placement="drive")
+    res = run_session(load_cabinet(builtin_cabinet()), options, say=lines.append)
+    text = format_table(res.trials)
+    assert res.stopped is None, res.events
+    assert "drives enabled in CSP (cascade closed in the drive)" in lines[0]
+    first, second = res.trials
+    assert 0.3 < first.max_mm < 20.0, text
+    assert second.rms_mm < 0.5 * first.rms_mm and second.max_mm < 0.8 * first.max_mm, text
+    u = load_table(table, {"n_intervals": 10_000}).u
+    # the start ramp from rest covers λ < 0.06 at 0.12 trials/s: nothing learned there, the
+    # Q-filter (45 intervals) reaches in from both sides only
+    assert np.all(u[50:550] == 0.0)
+    assert np.abs(u[1000:]).max() > 1e-5

@@ -1,8 +1,10 @@
 """The cyclic layout of a cabinet: every axis' PDO maps, and the frames the master exchanges.
 
 ``rpdo_layout = "per-axis"``: RPDO n of node k uses the default COB-ID 0x200/0x300/... + k.
-``rpdo_layout = "shared"`` (CAN FD): RPDO1 of every axis goes on one frame, COB-ID 0x200; axis i
-maps dummies over the bytes of the other axes, so each drive picks its own slice.
+``rpdo_layout = "shared"`` (CAN FD): RPDO n of every axis goes on one frame, COB-ID 0x200 for
+RPDO1, 0x300 for RPDO2 (RPDOn "of node 0", unused by any node); axis i maps dummies over the bytes
+of the other axes, so each drive picks its own slice. A second shared RPDO carries what does not
+fit the 64 bytes of the first (e.g. CSP with velocity and torque offsets: 12 bytes x 6 axes).
 TPDO n of node k uses the default COB-ID 0x180/0x280/... + k. All cyclic PDOs are synchronous
 (transmission type 1): RPDOs take effect at the next SYNC, TPDOs are sampled and sent on SYNC.
 """
@@ -11,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from drivers.cabinet import SHARED_RPDO_COB_ID, AxisConfig, CabinetConfig
+from drivers.cabinet import AxisConfig, CabinetConfig, shared_rpdo_cob_id
 from drivers.canopen import cob, datatypes
 from drivers.canopen.busload import FrameSpec
 from drivers.canopen.eds import load_dictionary, lookup
@@ -61,12 +63,16 @@ def axis_layouts(cabinet: CabinetConfig) -> tuple[AxisLayout, ...]:
     for i, axis in enumerate(cabinet.axes):
         rpdos = []
         for n, entries in enumerate(rx_entries[i], start=1):
-            if n == 1 and cabinet.bus.rpdo_layout == "shared":
+            if cabinet.bus.rpdo_layout == "shared":
                 mapped: list[MappedObject] = []
                 for j in range(len(cabinet.axes)):
-                    own = rx_entries[j][0]
+                    if len(rx_entries[j]) < n:
+                        raise ConfigError(f"axis {cabinet.axes[j].name}: a shared RPDO layout "
+                                          f"needs the same number of RPDOs on every axis "
+                                          f"({axis.name} has {len(rx_entries[i])})")
+                    own = rx_entries[j][n - 1]
                     mapped += own if j == i else _dummies(own)
-                rpdos.append(PdoMap(1, True, SHARED_RPDO_COB_ID, tuple(mapped), fd))
+                rpdos.append(PdoMap(n, True, shared_rpdo_cob_id(n), tuple(mapped), fd))
             else:
                 rpdos.append(PdoMap(n, True, cob.rpdo(n, axis.node_id), tuple(entries), fd))
         tpdos = tuple(PdoMap(n, False, cob.tpdo(n, axis.node_id),
