@@ -137,22 +137,46 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.table_out is not None and not Path(args.table_out).resolve().parent.is_dir():
         raise ConfigError(f"{args.table_out}: its folder does not exist")
     listen = _address(args.tracker_listen, "--tracker-listen", port_required=True)
+    log = None if args.no_log else _log_file(args.log, experiment.name)
     options = SessionOptions(
         experiment, profile=args.profile, seed=args.seed,
         table_in=Path(args.ilc_table) if args.ilc_table else None,
         table_out=Path(args.table_out) if args.table_out else None, trials=args.trials,
         embedded=not args.external, tracker_listen=(listen[0], listen[1] or 0),
-        realtime=args.realtime, placement=args.placement)
+        realtime=args.realtime, placement=args.placement, log=log)
     result = run_session(cabinet, options, say=lambda s: print(s, flush=True))
     if result.trials:
         print(format_table(result.trials))
     print(f"{result.cycles} cycles in {result.wall_s:.1f} s wall "
           f"({result.cycles * cabinet.bus.cycle_time / max(result.wall_s, 1e-9):.2f} "
           f"simulated s per wall s)" + (f", {result.overruns} overruns" if args.realtime else ""))
+    if result.log is not None:
+        cycles = result.log.messages.get("/hil/cycle", 0)
+        print(f"session log: {result.log.path} ({cycles} cycle records, {result.log.dropped} "
+              "dropped)" + (f"; error: {result.log.error}" if result.log.error else ""))
     if result.stopped:
         print(f"hil run: stopped: {result.stopped}", file=sys.stderr)
         return EXIT_FAULT
     return EXIT_INTERRUPTED if result.interrupted else 0
+
+
+def _log_file(given: str | None, plan: str) -> Path:
+    """``--log FILE``, or sessions/PLAN-YYYYmmdd-HHMMSS.mcap here (the folder made if needed)."""
+    if given is not None:
+        path = Path(given)
+        if not path.resolve().parent.is_dir():
+            raise ConfigError(f"{given}: its folder does not exist")
+        return path
+    folder = Path("sessions")
+    folder.mkdir(exist_ok=True)
+    return folder / f"{plan}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from hil.log.report import format_report, read_report
+
+    print(format_report(read_report(args.session)))
+    return 0
 
 
 def cmd_scan(args: argparse.Namespace) -> int:
@@ -269,10 +293,12 @@ def build_parser() -> argparse.ArgumentParser:
                        "tracker on loopback, lock-step), after the static joint-offset "
                        "calibration; prints progress per trial and the per-trial table "
                        "(Table II columns) measured on the plant's true TCP.",
-                       epilog="Examples: 'hil run --plan experiment1 --table-out learned.npz' "
-                       "then 'hil run --plan experiment2 --ilc-table learned.npz' (the paper's "
-                       "Experiment 2). A real cabinet: 'hil run --external --cabinet rig.toml "
-                       "--tracker-listen 0.0.0.0:5555' (the bus budget is checked first). "
+                       epilog="Examples: 'hil run --log learned.mcap' then 'hil run --plan "
+                       "experiment2 --ilc-table learned.mcap' (the paper's Experiment 2, on the "
+                       "last table of that session; --table-out FILE.npz / --ilc-table FILE.npz "
+                       "work the same with a table file). A real cabinet: 'hil run "
+                       "--external --cabinet rig.toml --tracker-listen 0.0.0.0:5555' (the bus "
+                       "budget is checked first). 'hil report FILE.mcap' reads a log back. "
                        "Ctrl-C ramps λ̇ down and stops the drives; a second Ctrl-C quick-stops. "
                        "Exit status: 0 done, 1 stopped by the supervisor or a fault (the reason "
                        "is printed), 2 bad configuration, 3 bus error, 130 interrupted.")
@@ -284,8 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", help="plant profile of the embedded cabinet: paper (default "
                    "of sim.toml), rigid, or a profile file")
     p.add_argument("--seed", type=int, default=1, help="seed of the virtual tracker (default 1)")
-    p.add_argument("--ilc-table", metavar="FILE", help="start from this learned table (.npz "
-                   "from --table-out); it must match the path, N and the joints")
+    p.add_argument("--ilc-table", metavar="FILE", help="start from this learned table: a "
+                   ".npz from --table-out, or a session log (.mcap: its last table); it must "
+                   "match the path, N and the joints")
     p.add_argument("--table-out", metavar="FILE", help="write the learned table here after "
                    "every learning trial (atomically)")
     p.add_argument("--external", action="store_true",
@@ -297,11 +324,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="pace SYNC on the wall clock with absolute deadlines and count "
                         "overruns (default: lock-step, as fast as the CPU allows)")
+    p.add_argument("--log", metavar="FILE", help="session log (MCAP; open it in Foxglove or "
+                   "read it with the mcap reader); default sessions/PLAN-DATE-TIME.mcap")
+    p.add_argument("--no-log", action="store_true", help="write no session log")
     p.add_argument("--placement", choices=("controller", "drive"), default="controller",
                    help="where the cascade (4)-(9) is closed: 'controller' (drives in CST, "
                         "Fig. 2 of the paper; default) or 'drive' (drives in CSP with velocity "
                         "and torque offsets, the ILC shifts the setpoint to q_r + u)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("report", help="the per-trial table of a session log",
+                       description="Read a session log (MCAP, from hil run) and print its "
+                       "per-trial table with the columns of Tables II/III (on the plant's true "
+                       "TCP in simulated sessions), and next to it the tracker's own view of "
+                       "each trial. Reads only the file.")
+    p.add_argument("session", metavar="SESSION.mcap", help="the session log")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("sim-target", help="run a virtual drive cabinet on a CAN bus",
                        description="Serve a virtual cabinet of CiA 402 drives (one per [[axis]] "

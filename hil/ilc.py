@@ -61,6 +61,7 @@ Once per interval and trial
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
@@ -499,6 +500,22 @@ def save_table(path: str | os.PathLike[str], ilc: PathIlc, metadata: Mapping[str
     The file holds ``alpha``, ``u`` and ``metadata`` (JSON text): N, joints, N_q, f, gains, and
     the caller's keys (at least ``path_hash``; ``speed`` in trials/s is usual).
     """
+    data = table_bytes(ilc, metadata)
+    target = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def table_bytes(ilc: PathIlc, metadata: Mapping[str, Any]) -> bytes:
+    """The .npz content :func:`save_table` writes (e.g. for a session log's attachment)."""
     cfg = ilc.config
     meta: dict[str, Any] = dict(metadata)
     meta.update(format=TABLE_FORMAT, n_intervals=cfg.n_intervals, n_joints=cfg.n_joints,
@@ -508,32 +525,27 @@ def save_table(path: str | os.PathLike[str], ilc: PathIlc, metadata: Mapping[str
         text = json.dumps(meta, sort_keys=True)
     except TypeError as exc:
         raise ConfigError(f"ilc table metadata: not JSON-serialisable: {exc}") from exc
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, alpha=ilc.alpha, u=ilc.u, metadata=np.array(text))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buffer = io.BytesIO()
+    np.savez(buffer, alpha=ilc.alpha, u=ilc.u, metadata=np.array(text))
+    return buffer.getvalue()
 
 
-def load_table(path: str | os.PathLike[str], expected: Mapping[str, Any]) -> IlcTables:
+def load_table(path: str | os.PathLike[str], expected: Mapping[str, Any], *,
+               content: bytes | None = None) -> IlcTables:
     """Read a table written by :func:`save_table`, refusing an incompatible one.
 
     Args:
-        path: the .npz file.
+        path: the .npz file (with ``content``: only the name the messages give it).
         expected: metadata the table must match, e.g. ``{"n_intervals": 10000, "n_joints": 6,
             "path_hash": ...}``; every key given is compared.
+        content: the .npz bytes, e.g. an attachment of a session log.
 
     Raises:
         ConfigError: unreadable file, or a mismatch (the message names the key and both values).
     """
+    source: Any = path if content is None else io.BytesIO(content)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with np.load(source, allow_pickle=False) as data:
             alpha = np.array(data["alpha"], dtype=float)
             u = np.array(data["u"], dtype=float)
             meta = json.loads(str(data["metadata"]))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -64,13 +65,44 @@ def _rms(x: np.ndarray) -> float:
     return math.sqrt(float(np.mean(np.square(x)))) if x.size else math.nan
 
 
-def ilc_label(r: TrialResult) -> str:
+class TrialFigures(Protocol):
+    """What a per-trial table shows (a ``TrialResult``, or a trial read back from a log)."""
+
+    @property
+    def index(self) -> int: ...
+
+    @property
+    def speed(self) -> float: ...
+
+    @property
+    def learning(self) -> bool: ...
+
+    @property
+    def output(self) -> bool: ...
+
+    @property
+    def complete(self) -> bool: ...
+
+    @property
+    def max_mm(self) -> float: ...
+
+    @property
+    def rms_mm(self) -> float: ...
+
+    @property
+    def max_mdeg(self) -> float: ...
+
+    @property
+    def rms_mdeg(self) -> float: ...
+
+
+def ilc_label(r: TrialFigures) -> str:
     """'on', 'off', 'ff' (applied, not learning) or 'learn' (learning, not applied)."""
     return {(True, True): "on", (False, False): "off", (False, True): "ff",
             (True, False): "learn"}[(r.learning, r.output)]
 
 
-def progress_line(r: TrialResult, wall_s: float | None = None) -> str:
+def progress_line(r: TrialFigures, wall_s: float | None = None) -> str:
     """The line shown at the end of each trial."""
     tail = "" if wall_s is None else f"  ({wall_s:.0f} s)"
     part = "" if r.complete else "  (partial)"
@@ -78,7 +110,7 @@ def progress_line(r: TrialResult, wall_s: float | None = None) -> str:
             f"RMS {r.rms_mm:.3f} mm  orientation max {r.max_mdeg:.1f}e-3°{part}{tail}")
 
 
-def format_table(results: Sequence[TrialResult]) -> str:
+def format_table(results: Sequence[TrialFigures]) -> str:
     """The per-trial table: the columns of Table II, and max error against trial 0."""
     base = results[0].max_mm if results else math.nan
     lines = ["trial  λ̇ (1/s)  ILC    ‖e‖∞ (mm)  RMS(e) (mm)  ‖e_o‖∞ (1e-3°)  RMS(e_o) (1e-3°)"

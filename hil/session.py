@@ -62,11 +62,15 @@ from hil.calibration import CalibrationResult, calibrate
 from hil.control import ComputedTorque
 from hil.demo import embedded_channel, embedded_master
 from hil.experiment import Experiment, Trial, load_experiment
-from hil.ilc import IlcConfig, PathIlc, load_table, save_table
+from hil.ilc import IlcConfig, PathIlc, load_table, save_table, table_bytes
+from hil.log.logger import LogSummary, SessionLog
+from hil.log.session_log import CycleRecorder, describe_session, trial_record
+from hil.log.tables import last_table
 from hil.metrics import TrialResult, orientation_errors, progress_line
 from hil.model.description import load_robot
+from hil.model.urdf import to_urdf
 from hil.nominal import NominalModel
-from hil.path import Path, load_path
+from hil.path import Path, default_path_file, load_path
 from hil.plan import Plan, load_plan
 from hil.supervisor import Event, SafetyStop, Supervisor
 from hil.timing import make_timing
@@ -92,6 +96,7 @@ class SessionOptions:
         tracker_listen: (host, port) the tracker receiver binds to (external sessions).
         realtime: pace SYNC on the wall clock (absolute deadlines, overruns counted).
         placement: where the cascade is closed, ``controller`` (CST) or ``drive`` (CSP).
+        log: write the session log (MCAP, ``hil/log``) to this file.
     """
 
     experiment: Experiment
@@ -104,6 +109,7 @@ class SessionOptions:
     tracker_listen: tuple[str, int] = ("127.0.0.1", 0)
     realtime: bool = False
     placement: str = "controller"
+    log: FilePath | None = None
 
 
 #: Where the cascade is closed (see the module docstring).
@@ -122,6 +128,7 @@ class SessionResult:
     cycles: int = 0
     wall_s: float = 0.0
     overruns: int = 0
+    log: LogSummary | None = None
 
 
 def placed_cabinet(cabinet: CabinetConfig, placement: str) -> CabinetConfig:
@@ -160,7 +167,11 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
     plan = load_plan(path, model, max(t.speed for t in trials))
     ilc = PathIlc(_ilc_config(exp, path, robot.n_joints))
     if options.table_in is not None:
-        tables = load_table(options.table_in, _table_keys(ilc.config, path))
+        content, name = None, options.table_in
+        if options.table_in.suffix == ".mcap":  # the last table of that session
+            attachment, content = last_table(options.table_in)
+            name = FilePath(f"{options.table_in}:{attachment}")
+        tables = load_table(name, _table_keys(ilc.config, path), content=content)
         ilc.set_tables(tables.alpha, tables.u)
     elif exp.ilc_table == "required":
         raise ConfigError(f"plan {exp.name!r} needs a learned table: give --ilc-table FILE")
@@ -169,7 +180,24 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
                                               for a in cabinet.axes))
     cabinet = placed_cabinet(cabinet, options.placement)
     check_budget(cabinet.budget())  # the placement's PDOs, before anything is sent
-    run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say)
+    log = None
+    if options.log is not None:
+        log = SessionLog(options.log)  # the logger boots while the cabinet comes up
+        _describe(log, exp, cabinet, robot, path, options)
+    run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say, log)
+    try:
+        result = _execute(run, cabinet, plan, options)
+    finally:
+        if log is not None:
+            summary = log.close()
+            if summary.error:
+                say(f"session log {summary.path}: {summary.error}")
+    result.log = summary if log is not None else None
+    return result
+
+
+def _execute(run: _Run, cabinet: CabinetConfig, plan: Plan,
+             options: SessionOptions) -> SessionResult:
     with UdpTrackerSource(options.tracker_listen, max_per_read=200) as receiver:
         if options.embedded:
             from sim_target.cabinet import VirtualCabinet
@@ -192,6 +220,29 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
                     sim.shutdown()
         return run.execute(Master(cabinet, lockstep=not options.realtime), receiver,
                            Resampler(ResamplerConfig()), None)
+
+
+def _describe(log: SessionLog, exp: Experiment, cabinet: CabinetConfig, robot: Any, path: Path,
+              options: SessionOptions) -> None:
+    """The log's ``session`` metadata and attachments: what it takes to rerun the session."""
+    files: dict[str, tuple[str, bytes]] = {
+        "robot.urdf": ("application/xml", to_urdf(robot).encode())}
+    path_file = default_path_file() if exp.path == "default" else FilePath(exp.path)
+    for name, source in (("plan.toml", exp.source), ("path.toml", path_file),
+                         ("cabinet.toml", cabinet.source)):
+        if source is not None and FilePath(source).is_file():
+            files[name] = ("application/toml", FilePath(source).read_bytes())
+    plant = cabinet.axes[0].plant
+    if options.embedded and plant not in ("ideal", "inertia"):
+        from sim_target.profile import profile_path
+
+        files["plant_profile.toml"] = ("application/toml", profile_path(plant).read_bytes())
+    describe_session(log, {
+        "plan": exp.name, "path_digest": path.digest, "plant": plant if options.embedded
+        else "real", "seed": str(options.seed), "robot": robot.name,
+        "cycle_time_s": repr(cabinet.bus.cycle_time), "placement": options.placement,
+        "embedded": str(options.embedded), "realtime": str(options.realtime),
+        "table_in": str(options.table_in or "")}, files)
 
 
 def _ilc_config(exp: Experiment, path: Path, n_joints: int) -> IlcConfig:
@@ -253,7 +304,7 @@ class _Run:
 
     def __init__(self, exp: Experiment, trials: tuple[Trial, ...], model: NominalModel, path: Path,
                  plan: Plan, ilc: PathIlc, dt: float, options: SessionOptions,
-                 say: Callable[[str], None]) -> None:
+                 say: Callable[[str], None], log: SessionLog | None = None) -> None:
         self.exp, self.trials, self.model, self.path, self.plan = exp, trials, model, path, plan
         self.ilc, self.dt, self.options, self.say = ilc, dt, options, say
         robot = model.robot
@@ -262,6 +313,11 @@ class _Run:
         self.controller = ComputedTorque(model, dt)
         self.offsets = np.zeros(robot.n_joints)
         self.result = SessionResult([])
+        self.log = log
+        self.recorder = CycleRecorder(log, ilc.config.n_intervals) if log is not None else None
+        if log is not None:
+            self.supervisor.listeners.append(
+                lambda ev: log.event(round(ev.time_s * 1e9), ev.kind, ev.text))
 
     # -- one cycle ------------------------------------------------------------------------------
     def _measure(self) -> tuple[np.ndarray, np.ndarray, Estimate]:
@@ -277,16 +333,20 @@ class _Run:
         return q, qd, self.resampler.estimate(now)
 
     def _command(self, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, qd_r: np.ndarray,
-                 qdd_r: np.ndarray, u: np.ndarray | None) -> None:
+                 qdd_r: np.ndarray, u: np.ndarray | None) -> np.ndarray:
+        """Check, send; the command sent: torques (N·m) or setpoints (rad, drive placement)."""
         self.supervisor.check_state(q, q_ref, self.master.clock.now_ns() * 1e-9, self.names)
         if self.options.placement == "drive":
-            self.master.set_targets(list(q_ref if u is None else q_ref + u))
+            command = q_ref if u is None else q_ref + u
+            self.master.set_targets(list(command))
             self.master.set_feedforward(
                 velocities=list(qd_r),
                 torques=list(self.controller.feedforward(q, qd, qd_r, qdd_r)))
         else:
-            self.master.set_targets(list(self.controller.torque(q, qd, q_ref, qd_r, qdd_r, u)))
+            command = self.controller.torque(q, qd, q_ref, qd_r, qdd_r, u)
+            self.master.set_targets(list(command))
         self.master.send()
+        return command
 
     def _hold_where_enabled(self) -> None:
         """While the drives enable: hold each axis where it is against gravity."""
@@ -378,13 +438,14 @@ class _Run:
                 ilc.learning = trials[trial].learning
             q_r, qd_r, qdd_r = plan.reference(sample.lam, sample.lam_d, sample.lam_dd)
             q_ref = q_r + self.offsets
-            if self.truth is not None:  # the pose of this cycle against this cycle's reference
-                rec.add(sample.lam, *self.truth())
+            pose = self.truth() if self.truth is not None else None
+            if pose is not None:  # the pose of this cycle against this cycle's reference
+                rec.add(sample.lam, *pose)
             self.supervisor.check_tracker(estimate.valid, sample.time_ns * 1e-9)
             e_q = q_ref - q  # wrist axes: encoders (17)
+            x_r = np.asarray(path.position(sample.lam))
             if estimate.valid:  # main axes: the tracker's error mapped by J_v (12)
                 jv = model.jacobian(q_ref)[:3]
-                x_r = np.asarray(path.position(sample.lam))
                 e_q[:3] = np.linalg.solve(jv[:, :3], (x_r - estimate.position)
                                           - jv[:, 3:] @ e_q[3:])
             # no learning while the robot starts from or comes to rest: later trials pass
@@ -396,7 +457,16 @@ class _Run:
             ahead = trial + 1 < len(trials) and sample.lam + sample.lam_d * lead >= 1.0
             ilc.output = trials[trial + 1 if ahead else trial].output
             u = ilc.step(sample.lam, sample.lam_d, e_q, qd_r - qd, learn, dt)
-            self._command(q, qd, q_ref, qd_r, qdd_r, u)
+            command = self._command(q, qd, q_ref, qd_r, qdd_r, u)
+            if self.recorder is not None:
+                master = self.master
+                assert master.exchange is not None
+                self.recorder.cycle(
+                    master.clock.cycle, master.clock.now_ns(), trial, sample.lam, sample.lam_d,
+                    q_ref, q, qd, command, u, e_q, x_r,
+                    estimate.position if estimate.valid else None,
+                    (estimate.valid, learn and ilc.learning, ilc.output),
+                    (master.clock.overruns, master.exchange.missing_total), pose)
 
     def _finish(self, index: int, rec: _Recorder, *, complete: bool) -> TrialResult:
         t = self.trials[index]
@@ -406,6 +476,11 @@ class _Run:
                          np.asarray(rec.rotations))
             res.position = np.linalg.norm(np.asarray(self.path.position(lam)) - x, axis=1)
             res.orientation = orientation_errors(np.asarray(self.path.rotation(lam)), r)
+        if self.log is not None:
+            now = self.master.clock.now_ns()
+            self.log.trial(trial_record(res), now)
+            self.log.attach(f"ilc_table_trial{index}.npz", "application/x-npz",
+                            table_bytes(self.ilc, self._table_meta(t)), now)
         return res
 
     def _table_meta(self, trial: Trial) -> dict[str, Any]:

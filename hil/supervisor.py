@@ -63,14 +63,19 @@ class Supervisor:
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
     say: Callable[[str], None] = print
     events: list[Event] = field(default_factory=list)
+    #: called with every event as it is noted (e.g. the session log)
+    listeners: list[Callable[[Event], None]] = field(default_factory=list)
     missing_in_row: int = 0
     lost_tpdo_cycles: int = 0
     _tracker_bad: int = 0
     _tracker_reported: bool = False
 
     def note(self, time_s: float, kind: str, text: str) -> None:
-        self.events.append(Event(time_s, kind, text))
+        event = Event(time_s, kind, text)
+        self.events.append(event)
         self.say(f"  [{time_s:8.3f} s] {kind}: {text}")
+        for listener in self.listeners:
+            listener(event)
 
     def _stop(self, time_s: float, text: str) -> NoReturn:
         self.note(time_s, "fault", text)

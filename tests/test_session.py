@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from drivers.cabinet import load_cabinet
 from drivers.errors import ConfigError
@@ -16,6 +17,7 @@ from hil.ilc import IlcConfig, PathIlc, load_table, save_table
 from hil.metrics import format_table
 from hil.path import load_path
 from hil.session import SessionOptions, SessionResult, run_session
+from tests.test_session_log import read as read_log
 
 PLAN = """
 name = "two-fast"
@@ -44,7 +46,8 @@ def learned(tmp_path_factory: pytest.TempPathFactory) -> Learned:
     (folder / "plan.toml").write_text(PLAN)
     table = folder / "table.npz"
     lines: list[str] = []
-    options = SessionOptions(load_experiment(folder / "plan.toml"), table_out=table)
+    options = SessionOptions(load_experiment(folder / "plan.toml"), table_out=table,
+                             log=folder / "session.mcap")
     result = run_session(load_cabinet(builtin_cabinet()), options, say=lines.append)
     return Learned(result, lines, table)
 
@@ -65,6 +68,78 @@ def test_calibration_then_learning_lowers_the_true_error(learned: Learned) -> No
     assert "trial 1" in learned.lines[-1]
 
 
+def test_the_session_log_holds_every_cycle_trial_and_table(learned: Learned) -> None:
+    res = learned.result
+    assert res.log is not None and res.log.error is None and res.log.dropped == 0
+    topics, _ = read_log(res.log.path)
+    cycles, truth = topics["/hil/cycle"], topics["/sim/tcp_truth"]
+    assert len(cycles) == len(truth) == sum(r.position.size for r in res.trials)
+    t = np.array([c.t for c in cycles])
+    assert (np.diff(t) > 0).all()  # one controller clock, every cycle once
+    # the logged reference and truth give back the trial figures
+    x_r = np.array([c.x_r for c in cycles])
+    x = np.array([p.position for p in truth])
+    trial_of = np.array([c.trial for c in cycles])
+    for r, logged in zip(res.trials, topics["/hil/trial"], strict=True):
+        worst = 1e3 * np.linalg.norm(x_r[trial_of == r.index] - x[trial_of == r.index],
+                                     axis=1).max()
+        assert worst == pytest.approx(r.max_mm, rel=1e-9)
+        assert logged.max_mm == r.max_mm and logged.rms_mdeg == r.rms_mdeg
+    assert any(c.learning for c in cycles) and all(c.output for c in cycles)
+    with open(res.log.path, "rb") as f:
+        reader = make_reader(f)
+        names = [a.name for a in reader.iter_attachments()]
+        session = next(m for m in reader.iter_metadata() if m.name == "session").metadata
+    assert {"robot.urdf", "path.toml", "plan.toml", "plant_profile.toml",
+            "ilc_table_trial0.npz", "ilc_table_trial1.npz"} <= set(names)
+    assert session["plan"] == "two-fast" and session["path_digest"] == load_path().digest
+
+
+def test_a_session_log_is_a_table_source(learned: Learned, tmp_path: Path) -> None:
+    """--ilc-table SESSION.mcap takes the table after that session's last trial: the same as
+    the table file written after it; a log without tables is refused, naming the cause."""
+    assert learned.result.log is not None
+    from hil.log.tables import last_table
+
+    name, content = last_table(learned.result.log.path)
+    assert name == "ilc_table_trial1.npz"
+    keys = {"path_hash": load_path().digest, "n_intervals": 10_000}
+    from_log = load_table("log", keys, content=content)
+    from_file = load_table(learned.table, keys)
+    np.testing.assert_array_equal(from_log.u, from_file.u)
+    np.testing.assert_array_equal(from_log.alpha, from_file.alpha)
+    empty = tmp_path / "empty.mcap"
+    from hil.log.logger import SessionLog
+
+    SessionLog(empty).close()
+    with pytest.raises(ConfigError, match="holds no ILC table"):
+        last_table(empty)
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
+    with pytest.raises(ConfigError, match="not a readable session log"):
+        last_table(tmp_path / "junk.mcap")
+
+
+def test_the_report_reads_the_figures_back_from_the_log(learned: Learned,
+                                                        tmp_path: Path) -> None:
+    from hil.cli import main
+    from hil.log.report import format_report, read_report
+
+    assert learned.result.log is not None
+    report = read_report(learned.result.log.path)
+    assert [(t.index, t.max_mm, t.rms_mdeg) for t in report.trials] == [
+        (r.index, r.max_mm, r.rms_mdeg) for r in learned.result.trials]
+    assert report.metadata["plan"] == "two-fast"
+    for t, r in zip(report.trials, learned.result.trials, strict=True):
+        # the tracker sees the truth to within its noise and lag
+        assert abs(t.tracker_max_mm - r.max_mm) < 0.3 * r.max_mm
+        assert abs(t.tracker_rms_mm - r.rms_mm) < 0.3 * r.rms_mm
+    text = format_report(report)
+    assert "figures on the plant's true TCP" in text and "the tracker's view" in text
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"\x89MCAP0\r\n garbage")
+    assert main(["report", str(bad)]) == 2
+
+
 def test_the_learned_table_is_written_and_matches_the_path(learned: Learned) -> None:
     tables = load_table(learned.table, {"path_hash": load_path().digest, "n_intervals": 10_000})
     assert tables.metadata["speed"] == 0.12 and tables.metadata["experiment"] == "two-fast"
@@ -72,18 +147,21 @@ def test_the_learned_table_is_written_and_matches_the_path(learned: Learned) -> 
 
 
 def test_the_table_as_pure_feedforward(learned: Learned, tmp_path: Path) -> None:
-    """Experiment 2 in small: no learning, the table applied; the file is not touched."""
+    """Experiment 2 in small, from the first session's log: no learning, the table applied;
+    the log is not touched."""
     plan = tmp_path / "ff.toml"
     plan.write_text('ilc_table = "required"\n[ilc]\nt_d = 0.05\n[calibration]\nsettle_s = 0.4\n'
                     'iterations = 2\n[[trial]]\nspeed = 0.12\nlearning = false\n')
-    before = learned.table.read_bytes()
+    assert learned.result.log is not None
+    source = learned.result.log.path
+    before = source.read_bytes()
     res = run_session(load_cabinet(builtin_cabinet()),
-                      SessionOptions(load_experiment(plan), table_in=learned.table),
+                      SessionOptions(load_experiment(plan), table_in=source),
                       say=lambda s: None)
     (ff,) = res.trials
     first = learned.result.trials[0]
     assert ff.rms_mm < 0.6 * first.rms_mm, format_table([first, ff])
-    assert learned.table.read_bytes() == before
+    assert source.read_bytes() == before
 
 
 def test_bad_tables_are_refused_before_anything_moves(tmp_path: Path) -> None:

@@ -1,0 +1,1 @@
+"""Session logs in MCAP: fixed-size records per cycle, written by a logger process."""

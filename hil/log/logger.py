@@ -1,0 +1,169 @@
+"""The session logger: the control cycle fills records, a logger process writes the MCAP file.
+
+Nothing is encoded or written on the control cycle. Per cycle the session claims a slot of a
+shared-memory ring (``hil/log/ring.py``), fills the ``/hil/cycle`` record (and the true TCP pose
+in simulated sessions) in place — the record's bytes are already its CDR message
+(``hil/log/records.py``) — and publishes it. Sparse things (trials, events, metadata,
+attachments) go as frames over the logger's stdin, written by a feeder thread so that the
+cycle never waits on the pipe. The logger (``python -m hil.log.writer``, a process of its own
+with numpy and mcap only) drains both and writes one MCAP file.
+
+Crash safety: the logger flushes the file (chunk closed, written, fsync) at least every
+``flush_s`` (0.5 s) of wall time. ``close()`` (also after Ctrl-C/SIGTERM, from the session's
+``finally``) drains the ring and writes the summary and index. If the controller dies, the
+logger's stdin ends: it drains the ring and finishes the file itself. A full ring drops records
+and counts them (the ``dropped`` field of later records, ``LogSummary.dropped``).
+
+Log times are the controller's clock (the master's cycle clock, ns) for every topic.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from drivers.errors import ConfigError
+from hil.log.records import CYCLE, TCP_TRUTH, cdr
+from hil.log.ring import Ring
+
+#: What one ring slot holds: the cycle record, the truth record and whether the truth is set.
+SLOT = np.dtype([("cycle", CYCLE.dtype), ("truth", TCP_TRUTH.dtype), ("has_truth", "u1")])
+
+#: Event kinds → foxglove.Log levels (1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL).
+LEVELS = {"fault": 4, "tracker": 3, "stop": 2, "info": 2, "warning": 3}
+
+
+@dataclass
+class LogSummary:
+    """What the logger wrote: messages per topic, records dropped, and any error."""
+
+    path: Path
+    messages: dict[str, int] = field(default_factory=dict)
+    dropped: int = 0
+    error: str | None = None
+
+
+def frame(kind: str, meta: dict[str, object], payload: bytes = b"") -> bytes:
+    """One stdin frame: lengths of the JSON header and the payload (uint32 LE), then both."""
+    head = json.dumps({"kind": kind, **meta}).encode()
+    return (len(head).to_bytes(4, "little") + len(payload).to_bytes(4, "little") + head
+            + payload)
+
+
+class SessionLog:
+    """The controller's side of a session log (one per session; ``close`` ends it)."""
+
+    def __init__(self, path: str | os.PathLike[str], *, capacity: int = 16_384,
+                 flush_s: float = 0.5) -> None:
+        self.path = Path(path)
+        if not self.path.parent.is_dir():
+            raise ConfigError(f"{self.path}: its folder does not exist")
+        self._ring = Ring.create(SLOT, capacity)
+        self._process = subprocess.Popen(
+            [sys.executable, "-m", "hil.log.writer", self._ring.name, str(capacity),
+             str(self.path), str(flush_s)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=_child_env())
+        self._outbox: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
+        self._feeder = threading.Thread(target=self._feed, name="hil-log-feeder", daemon=True)
+        self._feeder.start()
+        self._slot: np.ndarray | None = None
+        self._summary: LogSummary | None = None
+
+    # -- per cycle ---------------------------------------------------------------------------
+    def claim(self) -> np.ndarray | None:
+        """The slot to fill this cycle (``slot["cycle"]``, ``slot["truth"]``,
+        ``slot["has_truth"]``), or None if the ring is full (counted)."""
+        slot = self._ring.claim()
+        if slot is not None:
+            slot["cycle"]["dropped"] = self._ring.dropped
+        self._slot = slot
+        return slot
+
+    def commit(self) -> None:
+        """Publish the slot filled since ``claim``."""
+        if self._slot is not None:
+            self._ring.publish()
+            self._slot = None
+
+    @property
+    def dropped(self) -> int:
+        return self._ring.dropped
+
+    # -- sparse -------------------------------------------------------------------------------
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self._outbox.put(frame("metadata", {"name": name, "data": data}))
+
+    def attach(self, name: str, media_type: str, data: bytes, time_ns: int) -> None:
+        self._outbox.put(frame("attach", {"name": name, "media_type": media_type,
+                                          "time_ns": int(time_ns)}, bytes(data)))
+
+    def trial(self, record: np.ndarray, time_ns: int) -> None:
+        """A ``hil.log.records.TRIAL.dtype`` record."""
+        self._outbox.put(frame("message", {"topic": "/hil/trial", "time_ns": int(time_ns)},
+                               cdr(record)))
+
+    def event(self, time_ns: int, kind: str, text: str) -> None:
+        sec, nsec = divmod(int(time_ns), 1_000_000_000)
+        msg = {"timestamp": {"sec": sec, "nsec": nsec}, "level": LEVELS.get(kind, 2),
+               "message": text, "name": kind, "file": "", "line": 0}
+        self._outbox.put(frame("message", {"topic": "/hil/events", "time_ns": int(time_ns)},
+                               json.dumps(msg).encode()))
+
+    def _feed(self) -> None:
+        pipe = self._process.stdin
+        assert pipe is not None
+        try:
+            while (data := self._outbox.get()) is not None:
+                pipe.write(data)
+                pipe.flush()
+        except (BrokenPipeError, OSError):
+            pass  # the logger is gone: close() reports it
+        finally:
+            with contextlib.suppress(OSError):
+                pipe.close()
+
+    # -- end ----------------------------------------------------------------------------------
+    def close(self, timeout: float = 60.0) -> LogSummary:
+        """Drain, finish the file, stop the logger; the summary. Safe to call twice."""
+        if self._summary is not None:
+            return self._summary
+        self._ring.close()
+        self._outbox.put(frame("finish", {}))
+        self._outbox.put(None)
+        self._feeder.join(timeout)
+        summary = LogSummary(self.path, dropped=self._ring.dropped)
+        try:
+            self._process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait()
+            summary.error = f"the logger did not finish within {timeout:g} s"
+        assert self._process.stdout is not None
+        lines = self._process.stdout.read().decode(errors="replace").strip().splitlines()
+        self._process.stdout.close()
+        try:
+            report = json.loads(lines[-1])
+            summary.messages, summary.error = report["messages"], report["error"]
+        except (ValueError, IndexError, KeyError):
+            summary.error = summary.error or (f"the logger ended with status "
+                                              f"{self._process.returncode} and no summary")
+        self._ring.release()
+        self._summary = summary
+        return summary
+
+
+def _child_env() -> dict[str, str]:
+    """The logger imports ``hil``: put this checkout first on its path."""
+    root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    return env

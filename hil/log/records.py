@@ -1,0 +1,122 @@
+"""The per-cycle records of a session log: one field list, two views of it.
+
+Each message type is a flat list of fields (name, ROS 2 primitive type, array length, comment).
+From that one list come the ``ros2msg`` schema text that Foxglove and ``mcap_ros2`` decode, and a
+numpy structured dtype whose bytes ARE the message's CDR body (little endian, every primitive
+aligned to its size from the start of the body, fixed-size arrays without a length; XCDR1 as
+ROS 2 writes it). The control cycle fills a record of that dtype in place; the logger process
+prepends the 4-byte encapsulation header and writes it: no encoding on the control thread.
+
+Field names are the session-log contract (README, "Session logs"): add fields at the end.
+Units are SI: s, rad, rad/s, m, N·m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: CDR encapsulation header: CDR_LE, no options.
+CDR_HEADER = b"\x00\x01\x00\x00"
+
+_NUMPY = {"float64": "<f8", "float32": "<f4", "uint64": "<u8", "int64": "<i8", "uint32": "<u4",
+          "int32": "<i4", "uint16": "<u2", "int16": "<i2", "uint8": "u1", "bool": "u1"}
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    type: str  # a ROS 2 primitive: float64, uint32, bool, ...
+    count: int = 1  # > 1: a fixed-size array
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class MessageType:
+    """A flat message: its ROS 2 name (``package/msg/Name``), doc and fields."""
+
+    name: str
+    doc: str
+    fields: tuple[Field, ...]
+
+    @property
+    def schema(self) -> str:
+        """The ``.msg`` text (ros2msg schema encoding)."""
+        lines = [f"# {line}" for line in self.doc.splitlines()]
+        for f in self.fields:
+            array = f"[{f.count}]" if f.count > 1 else ""
+            lines.append(f"{f.type}{array} {f.name}" + (f"  # {f.doc}" if f.doc else ""))
+        return "\n".join(lines) + "\n"
+
+    @property
+    def dtype(self) -> np.dtype:
+        """numpy dtype laid out as the CDR body (offsets aligned as CDR aligns them)."""
+        names, formats, offsets = [], [], []
+        offset = 0
+        for f in self.fields:
+            size = np.dtype(_NUMPY[f.type]).itemsize
+            offset = -(-offset // size) * size
+            names.append(f.name)
+            formats.append((_NUMPY[f.type], (f.count,)) if f.count > 1 else _NUMPY[f.type])
+            offsets.append(offset)
+            offset += size * f.count
+        return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                         "itemsize": offset})
+
+
+CYCLE = MessageType("hil/msg/Cycle", "/hil/cycle: one control cycle of a session (SI units).", (
+    Field("cycle", "uint64", doc="cycle count since the drives were configured"),
+    Field("t", "float64", doc="s, controller clock (also the log time)"),
+    Field("trial", "int32", doc="trial index"),
+    Field("path_index", "uint32", doc="l_k = round(λ·N)"),
+    Field("lam", "float64", doc="path parameter λ"),
+    Field("lam_dot", "float64", doc="λ̇, trials/s"),
+    Field("q_r", "float64", 6, "reference joint angles incl. calibration offsets, rad"),
+    Field("q", "float64", 6, "measured joint angles (motor encoders, link side), rad"),
+    Field("qd", "float64", 6, "measured joint speeds, rad/s"),
+    Field("command", "float64", 6, "torque N·m (placement controller) or setpoint rad (drive)"),
+    Field("u", "float64", 6, "ILC output, rad"),
+    Field("e_q", "float64", 6, "joint error the ILC learns from, rad"),
+    Field("x_r", "float64", 3, "reference TCP position, m"),
+    Field("x", "float64", 3, "tracker estimate of the TCP position, m (NaN if invalid)"),
+    Field("e", "float64", 3, "x_r − x, m (NaN if invalid)"),
+    Field("tracker_valid", "bool", doc="the tracker estimate of this cycle is valid"),
+    Field("learning", "bool", doc="the ILC updated its table this cycle"),
+    Field("output", "bool", doc="the ILC output was applied"),
+    Field("overruns", "uint32", doc="real-time overruns so far"),
+    Field("missing_tpdos", "uint32", doc="TPDOs missing so far"),
+    Field("dropped", "uint32", doc="cycle records the logger lost so far (ring full)"),
+))
+
+TCP_TRUTH = MessageType("hil/msg/TcpTruth", "/sim/tcp_truth: the plant's true TCP pose.", (
+    Field("cycle", "uint64", doc="the /hil/cycle record of the same cycle"),
+    Field("position", "float64", 3, "m, world frame"),
+    Field("orientation", "float64", 4, "unit quaternion (w, x, y, z)"),
+))
+
+TRIAL = MessageType("hil/msg/Trial", "/hil/trial: one trial's figures (Table II columns).", (
+    Field("index", "int32", doc="trial index"),
+    Field("speed", "float64", doc="λ̇, trials/s"),
+    Field("learning", "bool", doc="the ILC learned in this trial"),
+    Field("output", "bool", doc="the ILC output was applied"),
+    Field("complete", "bool", doc="the whole path was run"),
+    Field("max_mm", "float64", doc="max position error, mm"),
+    Field("rms_mm", "float64", doc="RMS position error, mm"),
+    Field("max_mdeg", "float64", doc="max orientation error, 1e-3 deg"),
+    Field("rms_mdeg", "float64", doc="RMS orientation error, 1e-3 deg"),
+    Field("cycles", "uint32", doc="cycles the figures are over"),
+))
+
+#: foxglove.Log as JSON (the schema Foxglove's log panel reads); levels 1..5 DEBUG..FATAL.
+LOG_SCHEMA = """{"title": "foxglove.Log", "type": "object", "properties": {
+ "timestamp": {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
+   "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
+ "level": {"type": "integer", "minimum": 0, "maximum": 5},
+ "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
+ "line": {"type": "integer", "minimum": 0}}}"""
+
+
+def cdr(record: np.void | np.ndarray) -> bytes:
+    """The CDR message of a record (or of a one-element array) of a ``MessageType.dtype``."""
+    return CDR_HEADER + record.tobytes()

@@ -1,0 +1,107 @@
+"""``hil report SESSION.mcap``: the per-trial table of a session, from its log alone.
+
+Reads ``/hil/trial`` (the figures on the true TCP in simulated sessions, Table II columns) and,
+from ``/hil/cycle``, the tracker's own view of each trial: max and RMS of |x_r − x̂| over the
+cycles with a valid estimate. The CDR messages are read straight into the records' numpy dtypes
+(``hil/log/records.py``); a message of another layout is refused.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivers.errors import ConfigError
+from hil.log.records import CDR_HEADER, CYCLE, TRIAL, MessageType
+from hil.metrics import format_table
+
+
+@dataclass(frozen=True)
+class LoggedTrial:
+    """One trial as the log has it (the figures of ``/hil/trial``, the tracker's view)."""
+
+    index: int
+    speed: float
+    learning: bool
+    output: bool
+    complete: bool
+    max_mm: float
+    rms_mm: float
+    max_mdeg: float
+    rms_mdeg: float
+    tracker_max_mm: float = math.nan
+    tracker_rms_mm: float = math.nan
+
+
+@dataclass(frozen=True)
+class SessionReport:
+    path: Path
+    metadata: dict[str, str]
+    trials: list[LoggedTrial]
+    cycles: int
+
+
+def _records(messages: Iterator[bytes], mtype: MessageType, topic: str) -> np.ndarray:
+    size = mtype.dtype.itemsize
+    body = bytearray()
+    for data in messages:
+        if data[:4] != CDR_HEADER or len(data) != 4 + size:
+            raise ConfigError(f"{topic}: a message of {len(data)} bytes is not a {mtype.name} "
+                              f"({4 + size} bytes, CDR little endian)")
+        body += data[4:]
+    return np.frombuffer(bytes(body), mtype.dtype)
+
+
+def read_report(path: str | Path) -> SessionReport:
+    """The trials of the session log ``path``; ConfigError if it is not one."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            raw: dict[str, list[bytes]] = {"/hil/trial": [], "/hil/cycle": []}
+            for _, channel, message in reader.iter_messages(topics=list(raw),
+                                                            log_time_order=True):
+                raw[channel.topic].append(bytes(message.data))
+            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    except (OSError, McapError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a readable session log: {exc}") from exc
+    if not raw["/hil/trial"]:
+        raise ConfigError(f"{path}: no /hil/trial messages: not a session log, or the session "
+                          "ended before its first trial did")
+    trials = _records(iter(raw["/hil/trial"]), TRIAL, "/hil/trial")
+    cycles = _records(iter(raw["/hil/cycle"]), CYCLE, "/hil/cycle")
+    rows = []
+    for t in trials:
+        mine = cycles[(cycles["trial"] == t["index"]) & (cycles["tracker_valid"] != 0)]
+        err = 1e3 * np.linalg.norm(mine["e"], axis=1) if mine.size else np.zeros(0)
+        rows.append(LoggedTrial(
+            int(t["index"]), float(t["speed"]), bool(t["learning"]), bool(t["output"]),
+            bool(t["complete"]), float(t["max_mm"]), float(t["rms_mm"]), float(t["max_mdeg"]),
+            float(t["rms_mdeg"]),
+            float(err.max()) if err.size else math.nan,
+            math.sqrt(float(np.mean(err**2))) if err.size else math.nan))
+    return SessionReport(path, meta.get("session", {}), rows, int(cycles.size))
+
+
+def format_report(report: SessionReport) -> str:
+    """The table (true TCP where simulated), the tracker's view next to it, and the session."""
+    meta = report.metadata
+    head = (f"session log {report.path}: plan {meta.get('plan', '?')}, plant "
+            f"{meta.get('plant', '?')}, placement {meta.get('placement', '?')}, seed "
+            f"{meta.get('seed', '?')}, {report.cycles} cycles, revision "
+            f"{meta.get('git_revision', '?')[:12]}")
+    simulated = meta.get("plant", "real") != "real"
+    lines = [head, ("figures on the plant's true TCP:" if simulated else
+                    "figures on the tracker's estimate:"), format_table(report.trials), "",
+             "the tracker's view (|x_r − x̂| over valid estimates):",
+             "trial  ‖e‖∞ (mm)  RMS(e) (mm)"]
+    lines += [f"{t.index:5d}  {t.tracker_max_mm:9.3f}  {t.tracker_rms_mm:11.4f}"
+              for t in report.trials]
+    return "\n".join(lines)

@@ -1,0 +1,102 @@
+"""A single-producer, single-consumer ring of fixed-size records in shared memory.
+
+The control cycle (producer) claims the next slot, fills it in place and publishes it by
+advancing the write counter; the logger process (consumer) copies out every published slot and
+advances the read counter. Neither waits on the other: a full ring drops the record and counts
+it (``dropped``), so the cycle never blocks on the logger.
+
+Layout: a header of four uint64 (written, read, dropped, closed), then ``capacity`` slots of the
+record dtype. Each counter has one writer. The slot is written before the counter that publishes
+it; on x86-64 and ARMv8 (in-order stores for aligned 8-byte words seen by another process of the
+same machine, with numpy's plain stores) the consumer sees the slot complete once it sees the
+counter.
+"""
+
+from __future__ import annotations
+
+from multiprocessing import resource_tracker, shared_memory
+
+import numpy as np
+
+_WRITTEN, _READ, _DROPPED, _CLOSED = range(4)
+_HEADER = 4 * 8
+
+
+class Ring:
+    """The ring over one shared-memory block; ``create`` on the producer side, ``attach``
+    by name in the consumer."""
+
+    def __init__(self, shm: shared_memory.SharedMemory, dtype: np.dtype, capacity: int,
+                 owner: bool) -> None:
+        self._shm = shm
+        self.dtype = np.dtype(dtype)
+        self.capacity = capacity
+        self._owner = owner
+        self._head = np.ndarray((4,), np.uint64, shm.buf, 0)
+        self.slots = np.ndarray((capacity,), self.dtype, shm.buf, _HEADER)
+
+    @classmethod
+    def create(cls, dtype: np.dtype, capacity: int) -> Ring:
+        if capacity < 2:
+            raise ValueError("a ring needs at least 2 slots")
+        size = _HEADER + capacity * np.dtype(dtype).itemsize
+        ring = cls(shared_memory.SharedMemory(create=True, size=size), dtype, capacity, True)
+        ring._head[:] = 0
+        return ring
+
+    @classmethod
+    def attach(cls, name: str, dtype: np.dtype, capacity: int) -> Ring:
+        shm = shared_memory.SharedMemory(name=name)
+        # Python < 3.13 registers an attached block with the resource tracker as if it had made
+        # it, and unlinks it when this process ends: the producer owns it, so undo that
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+        return cls(shm, dtype, capacity, False)
+
+    @property
+    def name(self) -> str:
+        return self._shm.name
+
+    # -- producer ------------------------------------------------------------------------------
+    def claim(self) -> np.ndarray | None:
+        """The next free slot (a 0-d view to fill), or None when full (counted as dropped)."""
+        written = int(self._head[_WRITTEN])
+        if written - int(self._head[_READ]) >= self.capacity:
+            self._head[_DROPPED] += 1
+            return None
+        k = written % self.capacity
+        return self.slots[k:k + 1].reshape(())
+
+    def publish(self) -> None:
+        """Make the claimed slot visible to the consumer."""
+        self._head[_WRITTEN] += 1
+
+    def close(self) -> None:
+        """No more records (the consumer drains what is left and stops)."""
+        self._head[_CLOSED] = 1
+
+    @property
+    def dropped(self) -> int:
+        return int(self._head[_DROPPED])
+
+    @property
+    def closed(self) -> bool:
+        return bool(self._head[_CLOSED])
+
+    # -- consumer ------------------------------------------------------------------------------
+    def take(self, limit: int | None = None) -> np.ndarray:
+        """Copies of the published records not yet taken (oldest first), at most ``limit``."""
+        read, written = int(self._head[_READ]), int(self._head[_WRITTEN])
+        n = written - read if limit is None else min(written - read, limit)
+        if n <= 0:
+            return np.zeros(0, self.dtype)
+        idx = (read + np.arange(n)) % self.capacity
+        out = self.slots[idx]  # fancy indexing copies
+        self._head[_READ] = read + n
+        return out
+
+    def release(self) -> None:
+        """Detach; the producer also frees the block."""
+        del self._head, self.slots
+        self._shm.close()
+        if self._owner:
+            self._shm.unlink()

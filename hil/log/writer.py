@@ -1,0 +1,133 @@
+"""The logger process: ``python -m hil.log.writer RING CAPACITY FILE FLUSH_S``.
+
+Started by ``hil.log.logger.SessionLog``. It attaches to the session's shared-memory ring,
+reads sparse frames (``hil.log.logger.frame``) from stdin on a thread, and writes the MCAP file:
+zstd chunks, message indexes and statistics, a flush with fsync at least every FLUSH_S seconds.
+It ends on a "finish" frame once the ring is closed and drained, or when stdin ends (the
+controller died): then it drains the ring and finishes the file all the same. The last line on
+stdout is a JSON summary: messages per topic and the error, if any.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import sys
+import threading
+import time
+from typing import Any, BinaryIO
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from hil.log.logger import SLOT
+from hil.log.records import CYCLE, LOG_SCHEMA, TCP_TRUTH, TRIAL, MessageType, cdr
+from hil.log.ring import Ring
+
+_EOF = {"kind": "eof"}
+
+
+def read_frames(stream: BinaryIO, out: queue.SimpleQueue[tuple[dict[str, Any], bytes]]) -> None:
+    """Frames from ``stream`` into ``out`` until it ends (then an "eof" frame)."""
+    while len(lengths := stream.read(8)) == 8:
+        head_len, payload_len = (int.from_bytes(lengths[i:i + 4], "little") for i in (0, 4))
+        head = json.loads(stream.read(head_len))
+        out.put((head, stream.read(payload_len)))
+    out.put((_EOF, b""))
+
+
+class _Log:
+    """The MCAP file and its channels."""
+
+    def __init__(self, stream: BinaryIO) -> None:
+        self.writer = Writer(stream, chunk_size=4 * 1024 * 1024,
+                             compression=CompressionType.ZSTD)
+        self.writer.start(profile="ros2", library="hil-bridge")
+        self.channels = {topic: self._ros2(topic, mtype) for topic, mtype in
+                         (("/hil/cycle", CYCLE), ("/sim/tcp_truth", TCP_TRUTH),
+                          ("/hil/trial", TRIAL))}
+        log = self.writer.register_schema("foxglove.Log", "jsonschema", LOG_SCHEMA.encode())
+        self.channels["/hil/events"] = self.writer.register_channel("/hil/events", "json", log)
+        self.sequence = dict.fromkeys(self.channels, 0)
+        self.messages: dict[str, int] = {}
+
+    def _ros2(self, topic: str, mtype: MessageType) -> int:
+        schema = self.writer.register_schema(mtype.name, "ros2msg", mtype.schema.encode())
+        return int(self.writer.register_channel(topic, "cdr", schema))
+
+    def add(self, topic: str, data: bytes, time_ns: int) -> None:
+        self.writer.add_message(self.channels[topic], log_time=time_ns, data=data,
+                                publish_time=time_ns, sequence=self.sequence[topic])
+        self.sequence[topic] += 1
+        self.messages[topic] = self.messages.get(topic, 0) + 1
+
+    def slots(self, slots: np.ndarray) -> None:
+        for slot in slots:
+            rec = slot["cycle"]
+            t_ns = round(float(rec["t"]) * 1e9)
+            self.add("/hil/cycle", cdr(rec), t_ns)
+            if slot["has_truth"]:
+                self.add("/sim/tcp_truth", cdr(slot["truth"]), t_ns)
+
+    def sparse(self, head: dict[str, Any], payload: bytes) -> None:
+        kind = head["kind"]
+        if kind == "message":
+            self.add(head["topic"], payload, head["time_ns"])
+        elif kind == "metadata":
+            self.writer.add_metadata(head["name"], head["data"])
+        elif kind == "attach":
+            self.writer.add_attachment(create_time=time.time_ns(), log_time=head["time_ns"],
+                                       name=head["name"], media_type=head["media_type"],
+                                       data=payload)
+
+
+def write(ring: Ring, path: str, flush_s: float, inbox: queue.SimpleQueue[Any]) -> dict[str, int]:
+    """Write the file until finished or stdin ends; the messages per topic."""
+    with open(path, "wb") as stream:
+        log = _Log(stream)
+        finished = ended = False
+        last_flush = time.monotonic()
+        while True:
+            taken = ring.take(4096)
+            log.slots(taken)
+            while not inbox.empty():
+                head, payload = inbox.get()
+                finished |= head["kind"] == "finish"
+                ended |= head["kind"] == "eof"
+                log.sparse(head, payload)
+            if time.monotonic() - last_flush >= flush_s:
+                log.writer.flush()
+                os.fsync(stream.fileno())
+                last_flush = time.monotonic()
+            if (finished and ring.closed) or ended:
+                log.slots(ring.take())
+                break
+            if taken.size == 0:
+                time.sleep(0.002)
+        log.writer.finish()
+        stream.flush()
+        os.fsync(stream.fileno())
+    return log.messages
+
+
+def main(argv: list[str]) -> int:
+    ring_name, capacity, path, flush_s = argv[0], int(argv[1]), argv[2], float(argv[3])
+    messages: dict[str, int] = {}
+    error = None
+    inbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    threading.Thread(target=read_frames, args=(sys.stdin.buffer, inbox), daemon=True).start()
+    try:
+        ring = Ring.attach(ring_name, SLOT, capacity)
+        try:
+            messages = write(ring, path, flush_s, inbox)
+        finally:
+            ring.release()
+    except Exception as exc:  # the reason goes back to the controller
+        error = f"{type(exc).__name__}: {exc}"
+    print(json.dumps({"messages": messages, "error": error}), flush=True)
+    return 0 if error is None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
