@@ -152,8 +152,9 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"simulated s per wall s)" + (f", {result.overruns} overruns" if args.realtime else ""))
     if result.log is not None:
         cycles = result.log.messages.get("/hil/cycle", 0)
-        print(f"session log: {result.log.path} ({cycles} cycle records, {result.log.dropped} "
-              "dropped)" + (f"; error: {result.log.error}" if result.log.error else ""))
+        print(f"session log: {result.log.path} ({cycles} cycle records; dropped: "
+              f"{result.log.dropped} cycle records, {result.log.tracker_dropped} tracker "
+              "samples)" + (f"; error: {result.log.error}" if result.log.error else ""))
     if result.stopped:
         print(f"hil run: stopped: {result.stopped}", file=sys.stderr)
         return EXIT_FAULT
@@ -176,6 +177,19 @@ def cmd_report(args: argparse.Namespace) -> int:
     from hil.log.report import format_report, read_report
 
     print(format_report(read_report(args.session)))
+    return 0
+
+
+def cmd_log_recover(args: argparse.Namespace) -> int:
+    from hil.log.recover import format_recovery, recover
+
+    src = Path(args.file)
+    dst = Path(args.output) if args.output else src.with_suffix(".recovered.mcap")
+    try:
+        report = recover(src, dst, overwrite=args.force)
+    except OSError as exc:
+        raise ConfigError(f"{dst}: cannot write the recovered log: {exc}") from exc
+    print(format_recovery(report))
     return 0
 
 
@@ -340,6 +354,21 @@ def build_parser() -> argparse.ArgumentParser:
                        "each trial. Reads only the file.")
     p.add_argument("session", metavar="SESSION.mcap", help="the session log")
     p.set_defaults(func=cmd_report)
+
+    logs = sub.add_parser("log", help="session-log tools").add_subparsers(
+        dest="log_command", required=True, metavar="COMMAND")
+    p = logs.add_parser("recover", help="rewrite a damaged session log as a complete one",
+                        description="Read what is recoverable of a session log whose logger "
+                        "was killed or lost power (no footer; the public reader only streams "
+                        "such a file and its time-ordered read returns nothing), stopping at "
+                        "the first cut or corrupt record, and write a complete, indexed MCAP "
+                        "file with every schema, channel, message, metadata record and "
+                        "attachment before it. Says how much was lost. The input is only read.")
+    p.add_argument("file", metavar="FILE.mcap", help="the damaged log")
+    p.add_argument("-o", "--output", metavar="OUT.mcap",
+                   help="where to write (default FILE.recovered.mcap next to it)")
+    p.add_argument("--force", action="store_true", help="overwrite OUT.mcap if it exists")
+    p.set_defaults(func=cmd_log_recover)
 
     p = sub.add_parser("sim-target", help="run a virtual drive cabinet on a CAN bus",
                        description="Serve a virtual cabinet of CiA 402 drives (one per [[axis]] "

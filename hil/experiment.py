@@ -13,7 +13,7 @@ paper's Experiments 1 and 2)::
     [calibration]               # the static joint-offset calibration of Sec. V before trial 0
     enabled = true
     lam = 0.0                   # where on the path (λ)
-    settle_s = 0.6              # hold before each measurement, s
+    settle_s = 2.0              # hold before each measurement, s
     average_s = 0.2             # tracker average per measurement, s
     iterations = 3
 
@@ -57,12 +57,13 @@ class Calibration:
 
     The robot holds q_r(λ) for ``settle_s`` (s), the tracker is averaged over ``average_s``
     (s), and the main axes are offset by J_v⁻¹(x_r − x̄) (the 3-D measurement fixes three
-    joints); ``iterations`` times.
+    joints); ``iterations`` times. The settle time must outlast the velocity loops' integrators
+    (K_i,v/K_p,v = 0.8/s on J1 with Table I: 0.6 s left the `paper` plant 0.8 mm off).
     """
 
     enabled: bool = True
     lam: float = 0.0
-    settle_s: float = 0.6
+    settle_s: float = 2.0
     average_s: float = 0.2
     iterations: int = 3
 

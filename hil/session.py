@@ -173,6 +173,8 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
             name = FilePath(f"{options.table_in}:{attachment}")
         tables = load_table(name, _table_keys(ilc.config, path), content=content)
         ilc.set_tables(tables.alpha, tables.u)
+        learned_at = tables.metadata.get("speed")
+        say(f"ILC table from {name} (learned at λ̇ = {learned_at} trials/s)")
     elif exp.ilc_table == "required":
         raise ConfigError(f"plan {exp.name!r} needs a learned table: give --ilc-table FILE")
     if options.profile is not None:
@@ -314,6 +316,7 @@ class _Run:
         self.offsets = np.zeros(robot.n_joints)
         self.result = SessionResult([])
         self.log = log
+        self._states: dict[int, object] = {}  # node id → last logged CiA 402 state
         self.recorder = CycleRecorder(log, ilc.config.n_intervals) if log is not None else None
         if log is not None:
             self.supervisor.listeners.append(
@@ -323,14 +326,31 @@ class _Run:
     def _measure(self) -> tuple[np.ndarray, np.ndarray, Estimate]:
         report = self.master.collect()
         now = self.master.clock.now_ns()
+        if self.log is not None:
+            self._log_drive_states(now)
         self.supervisor.check_report(report, now * 1e-9)
         for received in self.receiver.read_datagrams(0.0):
-            for s in received.datagram.samples:
+            datagram = received.datagram
+            for s in datagram.samples:
                 valid = bool(Status(s.status) & Status.VALID)
                 self.resampler.ingest(Measurement(s.t_ns, np.asarray(s.position),
                                                   np.asarray(s.sigma), valid, now))
+                if self.log is not None:
+                    self.log.tracker_sample(s.t_ns, now, datagram.sender_id, datagram.sequence,
+                                            s.position, s.sigma, int(s.status))
         q, qd = np.asarray(self.master.positions()), np.asarray(self.master.velocities())
         return q, qd, self.resampler.estimate(now)
+
+    def _log_drive_states(self, now: int) -> None:
+        """``/drives/status``: every change of a drive's CiA 402 state."""
+        assert self.log is not None
+        for axis, proxy in zip(self.master.axes, self.master.proxies, strict=True):
+            state = proxy.state
+            if self._states.get(axis.node_id, "") is not state:
+                self._states[axis.node_id] = state
+                self.log.drive_status(now, axis.node_id, axis.name,
+                                      state.name if state is not None else "UNKNOWN",
+                                      proxy.fault_active)
 
     def _command(self, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, qd_r: np.ndarray,
                  qdd_r: np.ndarray, u: np.ndarray | None) -> np.ndarray:
@@ -350,6 +370,8 @@ class _Run:
 
     def _hold_where_enabled(self) -> None:
         """While the drives enable: hold each axis where it is against gravity."""
+        if self.log is not None:
+            self._log_drive_states(self.master.clock.now_ns())
         q = np.asarray(self.master.positions())
         if self.options.placement == "drive":
             self.master.set_targets(list(q))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,6 +94,17 @@ def test_the_session_log_holds_every_cycle_trial_and_table(learned: Learned) -> 
     assert {"robot.urdf", "path.toml", "plan.toml", "plant_profile.toml",
             "ilc_table_trial0.npz", "ilc_table_trial1.npz"} <= set(names)
     assert session["plan"] == "two-fast" and session["path_digest"] == load_path().digest
+    raw = topics["/tracker/raw"]  # one sample per datagram, one datagram per ms
+    assert len(raw) >= len(cycles) and res.log.tracker_dropped == 0
+    assert all(a.t_arrival <= b.t_arrival for a, b in itertools.pairwise(raw))
+    assert sum(r.status & 1 for r in raw) > 0.9 * len(raw)  # VALID
+    states: dict[int, list[str]] = {}
+    for msg in topics["/drives/status"]:
+        states.setdefault(msg["node"], []).append(msg["state"])
+    assert sorted(states) == [1, 2, 3, 4, 5, 6]
+    for seen in states.values():  # the enable sequence, each change once
+        assert seen[-1] == "OPERATION_ENABLED" and len(seen) >= 2
+        assert all(a != b for a, b in itertools.pairwise(seen))
 
 
 def test_a_session_log_is_a_table_source(learned: Learned, tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from hil.log.logger import SLOT, SessionLog
-from hil.log.records import CYCLE, TCP_TRUTH, TRIAL, MessageType
+from hil.log.records import CYCLE, TCP_TRUTH, TRACKER_RAW, TRIAL, MessageType
 from hil.log.ring import Ring
 
 
@@ -44,14 +45,17 @@ def read(path: Path) -> tuple[dict[str, list[Any]], Any]:
         reader = make_reader(f)
         summary = reader.get_summary()
         for schema, channel, message in reader.iter_messages(log_time_order=True):
-            if channel.message_encoding == "json":
-                value = json.loads(message.data)
-            else:
-                decoder = factory.decoder_for(channel.message_encoding, schema)
-                assert decoder is not None
-                value = decoder(message.data)
-            out.setdefault(channel.topic, []).append(value)
+            out.setdefault(channel.topic, []).append(decode(factory, schema, channel, message))
     return out, summary
+
+
+def decode(factory: DecoderFactory, schema: Any, channel: Any, message: Any) -> Any:
+    """A message as its reader sees it: JSON parsed, CDR through mcap_ros2's decoder."""
+    if channel.message_encoding == "json":
+        return json.loads(message.data)
+    decoder = factory.decoder_for(channel.message_encoding, schema)
+    assert decoder is not None
+    return decoder(message.data)
 
 
 def test_every_field_round_trips_through_the_public_reader(tmp_path: Path) -> None:
@@ -66,8 +70,10 @@ def test_every_field_round_trips_through_the_public_reader(tmp_path: Path) -> No
         slot["cycle"] = rec
         slot["truth"] = filled(TCP_TRUTH, k)
         slot["has_truth"] = k % 5 == 0
-        written.append((rec.copy(), slot["truth"].copy()))
+        written.append((rec.copy(), slot["truth"].copy(), bool(slot["has_truth"])))
         log.commit()
+    sample = filled(TRACKER_RAW, 11)
+    assert log.tracker_sample(*(sample[f.name].tolist() for f in TRACKER_RAW.fields))
     trial = filled(TRIAL, 7)
     log.trial(trial, 49_000_000)
     log.event(2_500_000, "fault", "node 3: EMCY 0x8611 (following error)")
@@ -75,10 +81,14 @@ def test_every_field_round_trips_through_the_public_reader(tmp_path: Path) -> No
     log.attach("plan.toml", "application/toml", b'name = "x"\n', 0)
     summary = log.close()
     assert summary.error is None and summary.dropped == 0
-    assert summary.messages == {"/hil/cycle": 50, "/sim/tcp_truth": 10, "/hil/trial": 1,
-                                "/hil/events": 1}
+    viz = [w for w in written if w[0]["cycle"] % 10 == 0]
+    expected = {"/hil/cycle": 50, "/sim/tcp_truth": 10, "/hil/trial": 1, "/hil/events": 1,
+                "/tracker/raw": 1, "/viz/reference": len(viz),
+                "/viz/measured": sum(bool(w[0]["tracker_valid"]) for w in viz),
+                "/viz/truth": sum(bool(w[2]) for w in viz)}
+    assert summary.messages == {k: v for k, v in expected.items() if v}
     topics, info = read(path)
-    for (rec, _), got in zip(written, topics["/hil/cycle"], strict=True):
+    for (rec, _, _), got in zip(written, topics["/hil/cycle"], strict=True):
         for f in CYCLE.fields:
             expect = rec[f.name]
             value = getattr(got, f.name)
@@ -92,6 +102,9 @@ def test_every_field_round_trips_through_the_public_reader(tmp_path: Path) -> No
     for truth, got in zip(truths, topics["/sim/tcp_truth"], strict=True):
         np.testing.assert_array_equal(got.position, truth["position"])
         np.testing.assert_array_equal(got.orientation, truth["orientation"])
+    got_sample = topics["/tracker/raw"][0]
+    for f in TRACKER_RAW.fields:
+        np.testing.assert_array_equal(np.asarray(getattr(got_sample, f.name)), sample[f.name])
     got_trial = topics["/hil/trial"][0]
     assert got_trial.max_mm == trial["max_mm"] and got_trial.index == trial["index"]
     event = topics["/hil/events"][0]
@@ -99,7 +112,16 @@ def test_every_field_round_trips_through_the_public_reader(tmp_path: Path) -> No
     assert event["timestamp"] == {"sec": 0, "nsec": 2_500_000}
     assert {c.topic: info.schemas[c.schema_id].name for c in info.channels.values()} == {
         "/hil/cycle": "hil/msg/Cycle", "/sim/tcp_truth": "hil/msg/TcpTruth",
-        "/hil/trial": "hil/msg/Trial", "/hil/events": "foxglove.Log"}
+        "/hil/trial": "hil/msg/Trial", "/hil/events": "foxglove.Log",
+        "/tracker/raw": "hil/msg/TrackerSample", "/drives/status": "hil.DriveStatus",
+        **dict.fromkeys(("/viz/reference", "/viz/measured", "/viz/truth"),
+                        "foxglove.PoseInFrame")}
+    for pose, (_, truth, has) in zip(topics.get("/viz/truth", []),
+                                       [w for w in viz if w[2]], strict=True):
+        p, q = pose["pose"]["position"], pose["pose"]["orientation"]
+        assert [p["x"], p["y"], p["z"]] == truth["position"].tolist()
+        assert [q["w"], q["x"], q["y"], q["z"]] == truth["orientation"].tolist()
+        assert pose["frame_id"] == "world" and has
     with open(path, "rb") as f:
         reader = make_reader(f)
         assert [(a.name, a.data) for a in reader.iter_attachments()] == [
@@ -156,7 +178,7 @@ def test_a_killed_controller_leaves_a_complete_indexed_file(tmp_path: Path) -> N
     topics, summary = read(path)
     assert [m.cycle for m in topics["/hil/cycle"]] == list(range(3000))
     assert topics["/hil/events"][0]["message"] == "about to be killed"
-    assert summary.statistics.message_count == 3001
+    assert summary.statistics.message_count == 3001 + 300  # and /viz/reference at 100 Hz
 
 
 def _running(pid: int) -> bool:
@@ -169,7 +191,50 @@ def _running(pid: int) -> bool:
 
 def test_the_readme_documents_every_field() -> None:
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    for mtype in (CYCLE, TCP_TRUTH, TRIAL):
+    for mtype in (CYCLE, TCP_TRUTH, TRIAL, TRACKER_RAW):
         for f in mtype.fields:
             kind = f.type + (f"[{f.count}]" if f.count > 1 else "")
             assert f"| `{f.name}` | {kind} |" in text, (mtype.name, f.name)
+
+
+def test_the_recorder_packs_what_the_fields_mean(tmp_path: Path) -> None:
+    """CycleRecorder packs one struct straight into the ring: every field decodes to the value
+    given, the error is x_r − x, an invalid estimate is NaN, the rotation a unit quaternion."""
+    import pinocchio as pin
+
+    from hil.log.session_log import CycleRecorder
+
+    path = tmp_path / "r.mcap"
+    log = SessionLog(path)
+    rec = CycleRecorder(log, 10_000)
+    rng = np.random.default_rng(3)
+    given = []
+    for k in range(3):
+        arrays = [rng.normal(size=6) for _ in range(6)]
+        x_r, x = rng.normal(size=3), rng.normal(size=3)
+        rot = pin.exp3(rng.normal(size=3))
+        valid = k != 1
+        rec.cycle(10 + k, 5_000_000 * (k + 1), 2, 0.12345 + k * 0.1, 0.1, *arrays, x_r,
+                  x if valid else None, (valid, k == 2, True), (7, 8),
+                  (x_r + 1, rot) if k != 2 else None)
+        given.append((arrays, x_r, x, rot, valid))
+    assert log.close().error is None
+    topics, _ = read(path)
+    cycles, truth = topics["/hil/cycle"], topics["/sim/tcp_truth"]
+    assert len(cycles) == 3 and len(truth) == 2
+    for k, (c, (arrays, x_r, x, _, valid)) in enumerate(zip(cycles, given, strict=True)):
+        assert (c.cycle, c.t, c.trial, c.lam_dot) == (10 + k, 5_000_000 * (k + 1) * 1e-9, 2, 0.1)
+        assert c.path_index == math.floor((0.12345 + k * 0.1) * 10_000 + 0.5)  # as l_k
+        for name, value in zip(("q_r", "q", "qd", "command", "u", "e_q"), arrays, strict=True):
+            np.testing.assert_array_equal(getattr(c, name), value)
+        np.testing.assert_array_equal(c.x_r, x_r)
+        if valid:
+            np.testing.assert_allclose(c.e, x_r - x, rtol=0, atol=1e-15)
+        else:
+            assert np.isnan(c.x).all() and np.isnan(c.e).all()
+        assert (c.tracker_valid, c.learning, c.output) == (valid, k == 2, True)
+        assert (c.overruns, c.missing_tpdos, c.dropped) == (7, 8, 0)
+    for t, (_, x_r, _, rot, _) in zip(truth, given, strict=False):
+        np.testing.assert_array_equal(t.position, x_r + 1)
+        w, xyz = t.orientation[0], np.asarray(t.orientation[1:])
+        np.testing.assert_allclose(pin.Quaternion(w, *xyz).toRotationMatrix(), rot, atol=1e-12)

@@ -23,20 +23,25 @@ import contextlib
 import json
 import os
 import queue
+import struct
 import subprocess
 import sys
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from drivers.errors import ConfigError
-from hil.log.records import CYCLE, TCP_TRUTH, cdr
+from hil.log.records import CYCLE, TCP_TRUTH, TRACKER_RAW, cdr, struct_format
 from hil.log.ring import Ring
 
 #: What one ring slot holds: the cycle record, the truth record and whether the truth is set.
 SLOT = np.dtype([("cycle", CYCLE.dtype), ("truth", TCP_TRUTH.dtype), ("has_truth", "u1")])
+#: The tracker samples' ring: one ``/tracker/raw`` record per slot.
+TRACKER_SLOT = TRACKER_RAW.dtype
+_TRACKER_PACKER = struct.Struct("<" + struct_format(TRACKER_RAW))
 
 #: Event kinds → foxglove.Log levels (1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL).
 LEVELS = {"fault": 4, "tracker": 3, "stop": 2, "info": 2, "warning": 3}
@@ -50,6 +55,7 @@ class LogSummary:
     messages: dict[str, int] = field(default_factory=dict)
     dropped: int = 0
     error: str | None = None
+    tracker_dropped: int = 0
 
 
 def frame(kind: str, meta: dict[str, object], payload: bytes = b"") -> bytes:
@@ -68,9 +74,10 @@ class SessionLog:
         if not self.path.parent.is_dir():
             raise ConfigError(f"{self.path}: its folder does not exist")
         self._ring = Ring.create(SLOT, capacity)
+        self._tracker = Ring.create(TRACKER_SLOT, capacity)
         self._process = subprocess.Popen(
-            [sys.executable, "-m", "hil.log.writer", self._ring.name, str(capacity),
-             str(self.path), str(flush_s)],
+            [sys.executable, "-m", "hil.log.writer", self._ring.name, self._tracker.name,
+             str(capacity), str(self.path), str(flush_s)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=_child_env())
         self._outbox: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
         self._feeder = threading.Thread(target=self._feed, name="hil-log-feeder", daemon=True)
@@ -88,6 +95,27 @@ class SessionLog:
         self._slot = slot
         return slot
 
+    def pack(self, packer: struct.Struct, *values: object) -> bool:
+        """Pack one whole slot with ``packer`` (a ``SLOT`` layout) and publish it: the cheap
+        way to log a cycle. False if the ring was full (counted)."""
+        offset = self._ring.claim_offset()
+        if offset is None:
+            return False
+        packer.pack_into(self._ring.buffer, offset, *values)
+        self._ring.publish()
+        return True
+
+    def tracker_sample(self, t_device: int, t_arrival: int, sender_id: int, sequence: int,
+                       position: Sequence[float], sigma: Sequence[float], status: int) -> bool:
+        """One tracker sample (``/tracker/raw``); False if its ring was full (counted)."""
+        offset = self._tracker.claim_offset()
+        if offset is None:
+            return False
+        _TRACKER_PACKER.pack_into(self._tracker.buffer, offset, t_device, t_arrival, sender_id,
+                                  sequence, *position, *sigma, status)
+        self._tracker.publish()
+        return True
+
     def commit(self) -> None:
         """Publish the slot filled since ``claim``."""
         if self._slot is not None:
@@ -96,7 +124,18 @@ class SessionLog:
 
     @property
     def dropped(self) -> int:
+        """Cycle records lost (ring full)."""
         return self._ring.dropped
+
+    @property
+    def tracker_dropped(self) -> int:
+        """Tracker samples lost (their ring full)."""
+        return self._tracker.dropped
+
+    @property
+    def free(self) -> int:
+        """Slots the ring has left before records are dropped."""
+        return self._ring.capacity - self._ring.backlog
 
     # -- sparse -------------------------------------------------------------------------------
     def metadata(self, name: str, data: dict[str, str]) -> None:
@@ -110,6 +149,13 @@ class SessionLog:
         """A ``hil.log.records.TRIAL.dtype`` record."""
         self._outbox.put(frame("message", {"topic": "/hil/trial", "time_ns": int(time_ns)},
                                cdr(record)))
+
+    def drive_status(self, time_ns: int, node: int, axis: str, state: str,
+                     fault: bool) -> None:
+        """A drive's CiA 402 state changed (``/drives/status``)."""
+        msg = {"node": node, "axis": axis, "state": state, "fault": fault}
+        self._outbox.put(frame("message", {"topic": "/drives/status", "time_ns": int(time_ns)},
+                               json.dumps(msg).encode()))
 
     def event(self, time_ns: int, kind: str, text: str) -> None:
         sec, nsec = divmod(int(time_ns), 1_000_000_000)
@@ -132,15 +178,34 @@ class SessionLog:
                 pipe.close()
 
     # -- end ----------------------------------------------------------------------------------
+    def kill_logger(self) -> None:
+        """Fault injection: SIGKILL the logger process (its file stays as it is on disk, with
+        no footer) and free this side; the log is closed after it."""
+        if self._summary is not None:
+            return
+        self._process.kill()
+        self._process.wait()
+        self._outbox.put(None)  # ends the feeder thread
+        self._feeder.join(10)
+        if self._process.stdout is not None:
+            self._process.stdout.close()
+        self._summary = LogSummary(self.path, dropped=self._ring.dropped,
+                                   tracker_dropped=self._tracker.dropped,
+                                   error="the logger was killed")
+        self._ring.release()
+        self._tracker.release()
+
     def close(self, timeout: float = 60.0) -> LogSummary:
         """Drain, finish the file, stop the logger; the summary. Safe to call twice."""
         if self._summary is not None:
             return self._summary
         self._ring.close()
+        self._tracker.close()
         self._outbox.put(frame("finish", {}))
         self._outbox.put(None)
         self._feeder.join(timeout)
-        summary = LogSummary(self.path, dropped=self._ring.dropped)
+        summary = LogSummary(self.path, dropped=self._ring.dropped,
+                             tracker_dropped=self._tracker.dropped)
         try:
             self._process.wait(timeout)
         except subprocess.TimeoutExpired:
@@ -157,6 +222,7 @@ class SessionLog:
             summary.error = summary.error or (f"the logger ended with status "
                                               f"{self._process.returncode} and no summary")
         self._ring.release()
+        self._tracker.release()
         self._summary = summary
         return summary
 

@@ -13,6 +13,8 @@ Units are SI: s, rad, rad/s, m, N·m.
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,6 +97,17 @@ TCP_TRUTH = MessageType("hil/msg/TcpTruth", "/sim/tcp_truth: the plant's true TC
     Field("orientation", "float64", 4, "unit quaternion (w, x, y, z)"),
 ))
 
+TRACKER_RAW = MessageType("hil/msg/TrackerSample",
+                          "/tracker/raw: every tracker sample as it arrived.", (
+    Field("t_device", "int64", doc="measurement time in the tracker's clock, ns"),
+    Field("t_arrival", "int64", doc="arrival, controller clock (the log time), ns"),
+    Field("sender_id", "uint32", doc="the datagram's sender id"),
+    Field("sequence", "uint32", doc="the datagram's sequence number"),
+    Field("position", "float64", 3, "m, tracker frame"),
+    Field("sigma", "float64", 3, "a-priori standard deviations, m"),
+    Field("status", "uint32", doc="status bits of wire format v1 (VALID = 1, ...)"),
+))
+
 TRIAL = MessageType("hil/msg/Trial", "/hil/trial: one trial's figures (Table II columns).", (
     Field("index", "int32", doc="trial index"),
     Field("speed", "float64", doc="λ̇, trials/s"),
@@ -115,6 +128,54 @@ LOG_SCHEMA = """{"title": "foxglove.Log", "type": "object", "properties": {
  "level": {"type": "integer", "minimum": 0, "maximum": 5},
  "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
  "line": {"type": "integer", "minimum": 0}}}"""
+
+
+_STRUCT = {"float64": "d", "float32": "f", "uint64": "Q", "int64": "q", "uint32": "I",
+           "int32": "i", "uint16": "H", "int16": "h", "uint8": "B", "bool": "?"}
+
+
+def struct_format(mtype: MessageType) -> str:
+    """The ``struct`` format (no byte-order prefix) of ``mtype.dtype``'s bytes, padding
+    included: packing a record's values with it gives the same bytes as filling the record."""
+    fields = mtype.dtype.fields
+    assert fields is not None
+    out, pos = [], 0
+    for f in mtype.fields:
+        offset = fields[f.name][1]
+        out.append("x" * (offset - pos) + _STRUCT[f.type] * f.count)
+        pos = offset + np.dtype(_NUMPY[f.type]).itemsize * f.count
+    return "".join(out)
+
+
+#: /drives/status, JSON: one message per change of a drive's CiA 402 state.
+DRIVE_STATUS_SCHEMA = """{"title": "hil.DriveStatus", "type": "object", "properties": {
+ "node": {"type": "integer", "description": "CANopen node id"},
+ "axis": {"type": "string"},
+ "state": {"type": "string", "description": "CiA 402 state, or UNKNOWN"},
+ "fault": {"type": "boolean"}}}"""
+
+
+#: foxglove.PoseInFrame as JSON: the poses Foxglove's 3D panel draws (``/viz/*``).
+POSE_SCHEMA = """{"title": "foxglove.PoseInFrame", "type": "object", "properties": {
+ "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
+   "nsec": {"type": "integer"}}},
+ "frame_id": {"type": "string"},
+ "pose": {"type": "object", "properties": {
+   "position": {"type": "object", "properties": {"x": {"type": "number"},
+     "y": {"type": "number"}, "z": {"type": "number"}}},
+   "orientation": {"type": "object", "properties": {"x": {"type": "number"},
+     "y": {"type": "number"}, "z": {"type": "number"}, "w": {"type": "number"}}}}}}}"""
+
+
+def pose_json(time_ns: int, position: Sequence[float],
+              orientation: Sequence[float] = (1.0, 0.0, 0.0, 0.0)) -> bytes:
+    """A foxglove.PoseInFrame in the base frame ``world``; orientation (w, x, y, z)."""
+    sec, nsec = divmod(int(time_ns), 1_000_000_000)
+    w, x, y, z = (float(v) for v in orientation)
+    p = [float(v) for v in position]
+    return json.dumps({"timestamp": {"sec": sec, "nsec": nsec}, "frame_id": "world",
+                       "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]},
+                                "orientation": {"x": x, "y": y, "z": z, "w": w}}}).encode()
 
 
 def cdr(record: np.void | np.ndarray) -> bytes:

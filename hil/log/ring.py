@@ -32,8 +32,12 @@ class Ring:
         self.dtype = np.dtype(dtype)
         self.capacity = capacity
         self._owner = owner
-        self._head = np.ndarray((4,), np.uint64, shm.buf, 0)
-        self.slots = np.ndarray((capacity,), self.dtype, shm.buf, _HEADER)
+        buf = shm.buf
+        assert buf is not None
+        # the counters through a memoryview: ~20x cheaper per access than numpy scalars
+        self._head = buf[:_HEADER].cast("Q")
+        self.slots = np.ndarray((capacity,), self.dtype, buf, _HEADER)
+        self._size = self.dtype.itemsize
 
     @classmethod
     def create(cls, dtype: np.dtype, capacity: int) -> Ring:
@@ -41,7 +45,8 @@ class Ring:
             raise ValueError("a ring needs at least 2 slots")
         size = _HEADER + capacity * np.dtype(dtype).itemsize
         ring = cls(shared_memory.SharedMemory(create=True, size=size), dtype, capacity, True)
-        ring._head[:] = 0
+        for i in range(4):
+            ring._head[i] = 0
         return ring
 
     @classmethod
@@ -59,12 +64,29 @@ class Ring:
     # -- producer ------------------------------------------------------------------------------
     def claim(self) -> np.ndarray | None:
         """The next free slot (a 0-d view to fill), or None when full (counted as dropped)."""
-        written = int(self._head[_WRITTEN])
-        if written - int(self._head[_READ]) >= self.capacity:
-            self._head[_DROPPED] += 1
+        head = self._head
+        written = head[_WRITTEN]
+        if written - head[_READ] >= self.capacity:
+            head[_DROPPED] += 1
             return None
         k = written % self.capacity
         return self.slots[k:k + 1].reshape(())
+
+    def claim_offset(self) -> int | None:
+        """Like :meth:`claim`, the byte offset of the slot in :attr:`buffer` (to pack into)."""
+        head = self._head
+        written = head[_WRITTEN]
+        if written - head[_READ] >= self.capacity:
+            head[_DROPPED] += 1
+            return None
+        return _HEADER + (written % self.capacity) * self._size
+
+    @property
+    def buffer(self) -> memoryview:
+        """The shared block (header and slots)."""
+        buf = self._shm.buf
+        assert buf is not None
+        return buf
 
     def publish(self) -> None:
         """Make the claimed slot visible to the consumer."""
@@ -76,7 +98,12 @@ class Ring:
 
     @property
     def dropped(self) -> int:
-        return int(self._head[_DROPPED])
+        return self._head[_DROPPED]
+
+    @property
+    def backlog(self) -> int:
+        """Records published and not yet taken."""
+        return self._head[_WRITTEN] - self._head[_READ]
 
     @property
     def closed(self) -> bool:
@@ -85,7 +112,7 @@ class Ring:
     # -- consumer ------------------------------------------------------------------------------
     def take(self, limit: int | None = None) -> np.ndarray:
         """Copies of the published records not yet taken (oldest first), at most ``limit``."""
-        read, written = int(self._head[_READ]), int(self._head[_WRITTEN])
+        read, written = self._head[_READ], self._head[_WRITTEN]
         n = written - read if limit is None else min(written - read, limit)
         if n <= 0:
             return np.zeros(0, self.dtype)
@@ -96,6 +123,7 @@ class Ring:
 
     def release(self) -> None:
         """Detach; the producer also frees the block."""
+        self._head.release()
         del self._head, self.slots
         self._shm.close()
         if self._owner:

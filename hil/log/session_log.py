@@ -4,7 +4,9 @@ per trial and per event records (``hil/log/logger.py`` does the writing)."""
 from __future__ import annotations
 
 import hashlib
+import math
 import platform
+import struct
 import subprocess
 from collections.abc import Mapping
 from datetime import UTC, datetime
@@ -14,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from hil.log.logger import SessionLog
-from hil.log.records import TRIAL
+from hil.log.logger import SLOT, SessionLog
+from hil.log.records import CYCLE, TCP_TRUTH, TRIAL, struct_format
 from hil.metrics import TrialResult
 
 
@@ -56,11 +58,16 @@ def describe_session(log: SessionLog, fields: Mapping[str, str],
 
 
 class CycleRecorder:
-    """Fills one ``/hil/cycle`` record (and the truth) per cycle into the log's ring."""
+    """Packs one ``/hil/cycle`` record (and the truth) per cycle straight into the log's ring:
+    one ``struct.pack_into`` of plain floats, about a tenth of filling the record's fields."""
 
     def __init__(self, log: SessionLog, n_intervals: int) -> None:
         self.log = log
         self.n = n_intervals
+        self._packer = struct.Struct("<" + struct_format(CYCLE) + struct_format(TCP_TRUTH)
+                                     + "B")
+        assert self._packer.size == SLOT.itemsize
+        self._no_truth = [0] + [math.nan] * 7
 
     def cycle(self, cycle: int, time_ns: int, trial: int, lam: float, lam_dot: float,
               q_r: np.ndarray, q: np.ndarray, qd: np.ndarray, command: np.ndarray,
@@ -69,30 +76,22 @@ class CycleRecorder:
               truth: tuple[np.ndarray, np.ndarray] | None) -> None:
         """One cycle: x None when the tracker estimate is invalid; flags (tracker valid,
         learning, output); counters (overruns, missing TPDOs); truth (position, rotation)."""
-        slot = self.log.claim()
-        if slot is None:
-            return
-        rec = slot["cycle"]
-        rec["cycle"], rec["t"], rec["trial"] = cycle, time_ns * 1e-9, trial
-        rec["path_index"] = int(lam * self.n + 0.5) % self.n
-        rec["lam"], rec["lam_dot"] = lam, lam_dot
-        rec["q_r"], rec["q"], rec["qd"], rec["command"] = q_r, q, qd, command
-        rec["u"], rec["e_q"], rec["x_r"] = u, e_q, x_r
+        xr = x_r.tolist()
         if x is None:
-            rec["x"] = rec["e"] = np.nan
+            xs = e = [math.nan] * 3
         else:
-            rec["x"], rec["e"] = x, x_r - x
-        rec["tracker_valid"], rec["learning"], rec["output"] = flags
-        rec["overruns"], rec["missing_tpdos"] = counters
-        if truth is not None:
-            t = slot["truth"]
-            t["cycle"], t["position"] = cycle, truth[0]
-            xyzw = pin.Quaternion(truth[1]).coeffs()
-            t["orientation"] = (xyzw[3], xyzw[0], xyzw[1], xyzw[2])
-            slot["has_truth"] = 1
+            xs = x.tolist()
+            e = [a - b for a, b in zip(xr, xs, strict=True)]
+        if truth is None:
+            pose, has_truth = self._no_truth, 0
         else:
-            slot["has_truth"] = 0
-        self.log.commit()
+            w = pin.Quaternion(truth[1]).coeffs().tolist()  # x, y, z, w
+            pose, has_truth = [cycle, *truth[0].tolist(), w[3], w[0], w[1], w[2]], 1
+        self.log.pack(self._packer, cycle, time_ns * 1e-9, trial,
+                      int(lam * self.n + 0.5) % self.n, lam, lam_dot, *q_r.tolist(),
+                      *q.tolist(), *qd.tolist(), *command.tolist(), *u.tolist(),
+                      *e_q.tolist(), *xr, *xs, *e, *flags, *counters, self.log.dropped,
+                      *pose, has_truth)
 
 
 def trial_record(res: TrialResult) -> np.ndarray:

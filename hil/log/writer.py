@@ -1,6 +1,6 @@
-"""The logger process: ``python -m hil.log.writer RING CAPACITY FILE FLUSH_S``.
+"""The logger process: ``python -m hil.log.writer RING TRACKER_RING CAPACITY FILE FLUSH_S``.
 
-Started by ``hil.log.logger.SessionLog``. It attaches to the session's shared-memory ring,
+Started by ``hil.log.logger.SessionLog``. It attaches to the session's shared-memory rings,
 reads sparse frames (``hil.log.logger.frame``) from stdin on a thread, and writes the MCAP file:
 zstd chunks, message indexes and statistics, a flush with fsync at least every FLUSH_S seconds.
 It ends on a "finish" frame once the ring is closed and drained, or when stdin ends (the
@@ -21,11 +21,26 @@ from typing import Any, BinaryIO
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from hil.log.logger import SLOT
-from hil.log.records import CYCLE, LOG_SCHEMA, TCP_TRUTH, TRIAL, MessageType, cdr
+from hil.log.logger import SLOT, TRACKER_SLOT
+from hil.log.records import (
+    CYCLE,
+    DRIVE_STATUS_SCHEMA,
+    LOG_SCHEMA,
+    POSE_SCHEMA,
+    TCP_TRUTH,
+    TRACKER_RAW,
+    TRIAL,
+    MessageType,
+    cdr,
+    pose_json,
+)
 from hil.log.ring import Ring
 
 _EOF = {"kind": "eof"}
+#: Poses for Foxglove's 3D panel, every VIZ_EVERY-th cycle: the reference TCP, the tracker's
+#: estimate and (simulated sessions) the true TCP with its orientation.
+VIZ_TOPICS = ("/viz/reference", "/viz/measured", "/viz/truth")
+VIZ_EVERY = 10
 
 
 def read_frames(stream: BinaryIO, out: queue.SimpleQueue[tuple[dict[str, Any], bytes]]) -> None:
@@ -46,9 +61,16 @@ class _Log:
         self.writer.start(profile="ros2", library="hil-bridge")
         self.channels = {topic: self._ros2(topic, mtype) for topic, mtype in
                          (("/hil/cycle", CYCLE), ("/sim/tcp_truth", TCP_TRUTH),
-                          ("/hil/trial", TRIAL))}
-        log = self.writer.register_schema("foxglove.Log", "jsonschema", LOG_SCHEMA.encode())
-        self.channels["/hil/events"] = self.writer.register_channel("/hil/events", "json", log)
+                          ("/hil/trial", TRIAL), ("/tracker/raw", TRACKER_RAW))}
+        for topic, name, schema in (("/hil/events", "foxglove.Log", LOG_SCHEMA),
+                                    ("/drives/status", "hil.DriveStatus",
+                                     DRIVE_STATUS_SCHEMA)):
+            sid = self.writer.register_schema(name, "jsonschema", schema.encode())
+            self.channels[topic] = self.writer.register_channel(topic, "json", sid)
+        pose = self.writer.register_schema("foxglove.PoseInFrame", "jsonschema",
+                                           POSE_SCHEMA.encode())
+        for topic in VIZ_TOPICS:
+            self.channels[topic] = self.writer.register_channel(topic, "json", pose)
         self.sequence = dict.fromkeys(self.channels, 0)
         self.messages: dict[str, int] = {}
 
@@ -67,8 +89,20 @@ class _Log:
             rec = slot["cycle"]
             t_ns = round(float(rec["t"]) * 1e9)
             self.add("/hil/cycle", cdr(rec), t_ns)
-            if slot["has_truth"]:
-                self.add("/sim/tcp_truth", cdr(slot["truth"]), t_ns)
+            truth = slot["truth"] if slot["has_truth"] else None
+            if truth is not None:
+                self.add("/sim/tcp_truth", cdr(truth), t_ns)
+            if int(rec["cycle"]) % VIZ_EVERY == 0:  # the 3D view, at 100 Hz
+                self.add("/viz/reference", pose_json(t_ns, rec["x_r"]), t_ns)
+                if rec["tracker_valid"]:
+                    self.add("/viz/measured", pose_json(t_ns, rec["x"]), t_ns)
+                if truth is not None:
+                    self.add("/viz/truth", pose_json(t_ns, truth["position"],
+                                                     truth["orientation"]), t_ns)
+
+    def samples(self, samples: np.ndarray) -> None:
+        for sample in samples:
+            self.add("/tracker/raw", cdr(sample), int(sample["t_arrival"]))
 
     def sparse(self, head: dict[str, Any], payload: bytes) -> None:
         kind = head["kind"]
@@ -82,7 +116,8 @@ class _Log:
                                        data=payload)
 
 
-def write(ring: Ring, path: str, flush_s: float, inbox: queue.SimpleQueue[Any]) -> dict[str, int]:
+def write(ring: Ring, tracker: Ring, path: str, flush_s: float,
+          inbox: queue.SimpleQueue[Any]) -> dict[str, int]:
     """Write the file until finished or stdin ends; the messages per topic."""
     with open(path, "wb") as stream:
         log = _Log(stream)
@@ -91,6 +126,7 @@ def write(ring: Ring, path: str, flush_s: float, inbox: queue.SimpleQueue[Any]) 
         while True:
             taken = ring.take(4096)
             log.slots(taken)
+            log.samples(tracker.take(4096))
             while not inbox.empty():
                 head, payload = inbox.get()
                 finished |= head["kind"] == "finish"
@@ -102,6 +138,7 @@ def write(ring: Ring, path: str, flush_s: float, inbox: queue.SimpleQueue[Any]) 
                 last_flush = time.monotonic()
             if (finished and ring.closed) or ended:
                 log.slots(ring.take())
+                log.samples(tracker.take())
                 break
             if taken.size == 0:
                 time.sleep(0.002)
@@ -112,17 +149,20 @@ def write(ring: Ring, path: str, flush_s: float, inbox: queue.SimpleQueue[Any]) 
 
 
 def main(argv: list[str]) -> int:
-    ring_name, capacity, path, flush_s = argv[0], int(argv[1]), argv[2], float(argv[3])
+    ring_name, tracker_name, capacity = argv[0], argv[1], int(argv[2])
+    path, flush_s = argv[3], float(argv[4])
     messages: dict[str, int] = {}
     error = None
     inbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
     threading.Thread(target=read_frames, args=(sys.stdin.buffer, inbox), daemon=True).start()
     try:
         ring = Ring.attach(ring_name, SLOT, capacity)
+        tracker = Ring.attach(tracker_name, TRACKER_SLOT, capacity)
         try:
-            messages = write(ring, path, flush_s, inbox)
+            messages = write(ring, tracker, path, flush_s, inbox)
         finally:
             ring.release()
+            tracker.release()
     except Exception as exc:  # the reason goes back to the controller
         error = f"{type(exc).__name__}: {exc}"
     print(json.dumps({"messages": messages, "error": error}), flush=True)
