@@ -29,7 +29,8 @@ def _cycles(log: SessionLog, first: int, n: int) -> None:
         assert slot is not None
         slot["cycle"]["cycle"] = k
         slot["cycle"]["t"] = k * 1e-3
-        slot["truth"]["cycle"] = k
+        slot["truth_position"] = (k, 0.0, 0.0)
+        slot["truth_rotation"] = np.eye(3).ravel()
         slot["has_truth"] = k % 4 == 0
         log.commit()
 

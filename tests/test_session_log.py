@@ -13,12 +13,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from hil.log.logger import SLOT, SessionLog
-from hil.log.records import CYCLE, TCP_TRUTH, TRACKER_RAW, TRIAL, MessageType
+from hil.log.records import (
+    CYCLE,
+    TCP_TRUTH,
+    TRACKER_RAW,
+    TRIAL,
+    MessageType,
+    quaternion_wxyz,
+)
 from hil.log.ring import Ring
 
 
@@ -68,9 +76,12 @@ def test_every_field_round_trips_through_the_public_reader(tmp_path: Path) -> No
         rec = filled(CYCLE, k)
         rec["t"] = k * 1e-3
         slot["cycle"] = rec
-        slot["truth"] = filled(TCP_TRUTH, k)
+        truth = filled(TCP_TRUTH, k)
+        rotation = pin.exp3(np.random.default_rng(k).normal(size=3))
+        truth["orientation"] = quaternion_wxyz(rotation)
+        slot["truth_position"], slot["truth_rotation"] = truth["position"], rotation.ravel()
         slot["has_truth"] = k % 5 == 0
-        written.append((rec.copy(), slot["truth"].copy(), bool(slot["has_truth"])))
+        written.append((rec.copy(), truth, bool(slot["has_truth"])))
         log.commit()
     sample = filled(TRACKER_RAW, 11)
     assert log.tracker_sample(*(sample[f.name].tolist() for f in TRACKER_RAW.fields))

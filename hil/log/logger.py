@@ -34,11 +34,16 @@ from pathlib import Path
 import numpy as np
 
 from drivers.errors import ConfigError
-from hil.log.records import CYCLE, TCP_TRUTH, TRACKER_RAW, cdr, struct_format
+from hil.log.records import CYCLE, TRACKER_RAW, cdr, struct_format
 from hil.log.ring import Ring
 
-#: What one ring slot holds: the cycle record, the truth record and whether the truth is set.
-SLOT = np.dtype([("cycle", CYCLE.dtype), ("truth", TCP_TRUTH.dtype), ("has_truth", "u1")])
+#: What one ring slot holds: the cycle record, the true TCP position (m) and rotation matrix
+#: (row-major; the logger makes the quaternion of /sim/tcp_truth), and whether they are set.
+SLOT = np.dtype({"names": ["cycle", "truth_position", "truth_rotation", "has_truth"],
+                 "formats": [CYCLE.dtype, ("<f8", (3,)), ("<f8", (9,)), "u1"],
+                 "offsets": [0, CYCLE.dtype.itemsize, CYCLE.dtype.itemsize + 24,
+                             CYCLE.dtype.itemsize + 96],
+                 "itemsize": CYCLE.dtype.itemsize + 104})
 #: The tracker samples' ring: one ``/tracker/raw`` record per slot.
 TRACKER_SLOT = TRACKER_RAW.dtype
 _TRACKER_PACKER = struct.Struct("<" + struct_format(TRACKER_RAW))
@@ -87,13 +92,31 @@ class SessionLog:
 
     # -- per cycle ---------------------------------------------------------------------------
     def claim(self) -> np.ndarray | None:
-        """The slot to fill this cycle (``slot["cycle"]``, ``slot["truth"]``,
-        ``slot["has_truth"]``), or None if the ring is full (counted)."""
+        """The slot to fill this cycle (``slot["cycle"]``, ``slot["truth_position"]``,
+        ``slot["truth_rotation"]``, ``slot["has_truth"]``), or None if the ring is full
+        (counted)."""
         slot = self._ring.claim()
         if slot is not None:
             slot["cycle"]["dropped"] = self._ring.dropped
         self._slot = slot
         return slot
+
+    def slot_views(self, offset: int, count: int) -> tuple[memoryview, int, np.ndarray]:
+        """(the ring's buffer, the byte offset of slot 0 in it, a (capacity, count) float64
+        view of every slot's bytes from ``offset`` on): to write a record's float fields with
+        one numpy call and the rest with ``struct.pack_into``."""
+        ring = self._ring
+        base = ring.slot_offset(0)
+        view = np.ndarray((ring.capacity, count), "<f8", ring.buffer, base + offset,
+                          (SLOT.itemsize, 8))
+        return ring.buffer, base, view
+
+    def claim_slot(self) -> int | None:
+        """Index of the next free slot (None: full, counted); fill it, then :meth:`publish`."""
+        return self._ring.claim_index()
+
+    def publish(self) -> None:
+        self._ring.publish()
 
     def pack(self, packer: struct.Struct, *values: object) -> bool:
         """Pack one whole slot with ``packer`` (a ``SLOT`` layout) and publish it: the cheap

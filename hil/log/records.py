@@ -14,7 +14,8 @@ Units are SI: s, rad, rad/s, m, N·m.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -167,8 +168,8 @@ POSE_SCHEMA = """{"title": "foxglove.PoseInFrame", "type": "object", "properties
      "y": {"type": "number"}, "z": {"type": "number"}, "w": {"type": "number"}}}}}}}"""
 
 
-def pose_json(time_ns: int, position: Sequence[float],
-              orientation: Sequence[float] = (1.0, 0.0, 0.0, 0.0)) -> bytes:
+def pose_json(time_ns: int, position: Iterable[float] | np.ndarray,
+              orientation: Iterable[float] | np.ndarray = (1.0, 0.0, 0.0, 0.0)) -> bytes:
     """A foxglove.PoseInFrame in the base frame ``world``; orientation (w, x, y, z)."""
     sec, nsec = divmod(int(time_ns), 1_000_000_000)
     w, x, y, z = (float(v) for v in orientation)
@@ -176,6 +177,25 @@ def pose_json(time_ns: int, position: Sequence[float],
     return json.dumps({"timestamp": {"sec": sec, "nsec": nsec}, "frame_id": "world",
                        "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]},
                                 "orientation": {"x": x, "y": y, "z": z, "w": w}}}).encode()
+
+
+def quaternion_wxyz(r: np.ndarray) -> tuple[float, float, float, float]:
+    """The unit quaternion (w, x, y, z), w ≥ 0, of a rotation matrix (3, 3) (Shepperd)."""
+    m = [[float(v) for v in row] for row in r]
+    trace = m[0][0] + m[1][1] + m[2][2]
+    if trace > 0:
+        s = math.sqrt(trace + 1.0) * 2
+        q = (0.25 * s, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s)
+    elif m[0][0] > m[1][1] and m[0][0] > m[2][2]:
+        s = math.sqrt(1.0 + m[0][0] - m[1][1] - m[2][2]) * 2
+        q = ((m[2][1] - m[1][2]) / s, 0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s)
+    elif m[1][1] > m[2][2]:
+        s = math.sqrt(1.0 + m[1][1] - m[0][0] - m[2][2]) * 2
+        q = ((m[0][2] - m[2][0]) / s, (m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s)
+    else:
+        s = math.sqrt(1.0 + m[2][2] - m[0][0] - m[1][1]) * 2
+        q = ((m[1][0] - m[0][1]) / s, (m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s)
+    return q if q[0] >= 0 else (-q[0], -q[1], -q[2], -q[3])
 
 
 def cdr(record: np.void | np.ndarray) -> bytes:

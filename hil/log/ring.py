@@ -64,22 +64,26 @@ class Ring:
     # -- producer ------------------------------------------------------------------------------
     def claim(self) -> np.ndarray | None:
         """The next free slot (a 0-d view to fill), or None when full (counted as dropped)."""
-        head = self._head
-        written = head[_WRITTEN]
-        if written - head[_READ] >= self.capacity:
-            head[_DROPPED] += 1
-            return None
-        k = written % self.capacity
-        return self.slots[k:k + 1].reshape(())
+        k = self.claim_index()
+        return None if k is None else self.slots[k:k + 1].reshape(())
 
     def claim_offset(self) -> int | None:
         """Like :meth:`claim`, the byte offset of the slot in :attr:`buffer` (to pack into)."""
+        index = self.claim_index()
+        return None if index is None else self.slot_offset(index)
+
+    def claim_index(self) -> int | None:
+        """Like :meth:`claim`, the slot's index (see :meth:`slot_offset`)."""
         head = self._head
         written = head[_WRITTEN]
         if written - head[_READ] >= self.capacity:
             head[_DROPPED] += 1
             return None
-        return _HEADER + (written % self.capacity) * self._size
+        return written % self.capacity
+
+    def slot_offset(self, index: int) -> int:
+        """Byte offset of slot ``index`` in :attr:`buffer`."""
+        return _HEADER + index * self._size
 
     @property
     def buffer(self) -> memoryview:

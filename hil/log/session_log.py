@@ -14,10 +14,9 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 import numpy as np
-import pinocchio as pin
 
 from hil.log.logger import SLOT, SessionLog
-from hil.log.records import CYCLE, TCP_TRUTH, TRIAL, struct_format
+from hil.log.records import CYCLE, TRIAL
 from hil.metrics import TrialResult
 
 
@@ -58,16 +57,28 @@ def describe_session(log: SessionLog, fields: Mapping[str, str],
 
 
 class CycleRecorder:
-    """Packs one ``/hil/cycle`` record (and the truth) per cycle straight into the log's ring:
-    one ``struct.pack_into`` of plain floats, about a tenth of filling the record's fields."""
+    """Writes one ``/hil/cycle`` record (and the truth) per cycle straight into the log's ring:
+    the 47 float fields (λ … e, contiguous in the record) with one numpy call into a view of
+    the slot, the rest with three ``struct.pack_into``: a handful of steps, since each one
+    costs a cold start in a paced cycle."""
+
+    _FLOATS = ("lam", "e")  # the first and last of the contiguous float64 fields
 
     def __init__(self, log: SessionLog, n_intervals: int) -> None:
         self.log = log
         self.n = n_intervals
-        self._packer = struct.Struct("<" + struct_format(CYCLE) + struct_format(TCP_TRUTH)
-                                     + "B")
-        assert self._packer.size == SLOT.itemsize
-        self._no_truth = [0] + [math.nan] * 7
+        fields = CYCLE.dtype.fields
+        assert fields is not None and SLOT.fields is not None
+        first, last = (fields[name][1] for name in self._FLOATS)
+        self._buffer, self._ring_header, self._floats = log.slot_views(
+            first, (last - first) // 8 + 3)
+        self._head = struct.Struct("<QdiI")  # cycle, t, trial, path_index
+        self._tail = struct.Struct("<???xIII")  # flags, overruns, missing, dropped
+        self._tail_at = fields["tracker_valid"][1]
+        _, _, self._truth = log.slot_views(SLOT.fields["truth_position"][1], 12)
+        self._has_truth_at = SLOT.fields["has_truth"][1]
+        self._nan3 = np.full(3, math.nan)
+        self._scalars = np.zeros(2)
 
     def cycle(self, cycle: int, time_ns: int, trial: int, lam: float, lam_dot: float,
               q_r: np.ndarray, q: np.ndarray, qd: np.ndarray, command: np.ndarray,
@@ -76,22 +87,26 @@ class CycleRecorder:
               truth: tuple[np.ndarray, np.ndarray] | None) -> None:
         """One cycle: x None when the tracker estimate is invalid; flags (tracker valid,
         learning, output); counters (overruns, missing TPDOs); truth (position, rotation)."""
-        xr = x_r.tolist()
-        if x is None:
-            xs = e = [math.nan] * 3
-        else:
-            xs = x.tolist()
-            e = [a - b for a, b in zip(xr, xs, strict=True)]
+        log = self.log
+        k = log.claim_slot()
+        if k is None:
+            return
+        base = k * SLOT.itemsize + self._ring_header
+        buf = self._buffer
+        scalars = self._scalars
+        scalars[0], scalars[1] = lam, lam_dot
+        xs = self._nan3 if x is None else x
+        np.concatenate((scalars, q_r, q, qd, command, u, e_q, x_r, xs, x_r - xs),
+                       out=self._floats[k])
+        self._head.pack_into(buf, base, cycle, time_ns * 1e-9, trial,
+                             int(lam * self.n + 0.5) % self.n)
+        self._tail.pack_into(buf, base + self._tail_at, *flags, *counters, log.dropped)
         if truth is None:
-            pose, has_truth = self._no_truth, 0
-        else:
-            w = pin.Quaternion(truth[1]).coeffs().tolist()  # x, y, z, w
-            pose, has_truth = [cycle, *truth[0].tolist(), w[3], w[0], w[1], w[2]], 1
-        self.log.pack(self._packer, cycle, time_ns * 1e-9, trial,
-                      int(lam * self.n + 0.5) % self.n, lam, lam_dot, *q_r.tolist(),
-                      *q.tolist(), *qd.tolist(), *command.tolist(), *u.tolist(),
-                      *e_q.tolist(), *xr, *xs, *e, *flags, *counters, self.log.dropped,
-                      *pose, has_truth)
+            buf[base + self._has_truth_at] = 0
+        else:  # the logger turns the matrix into the quaternion
+            np.concatenate((truth[0], truth[1].reshape(9)), out=self._truth[k])
+            buf[base + self._has_truth_at] = 1
+        log.publish()
 
 
 def trial_record(res: TrialResult) -> np.ndarray:

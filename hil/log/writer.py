@@ -33,6 +33,7 @@ from hil.log.records import (
     MessageType,
     cdr,
     pose_json,
+    quaternion_wxyz,
 )
 from hil.log.ring import Ring
 
@@ -72,6 +73,7 @@ class _Log:
         for topic in VIZ_TOPICS:
             self.channels[topic] = self.writer.register_channel(topic, "json", pose)
         self.sequence = dict.fromkeys(self.channels, 0)
+        self._truth = np.zeros((), TCP_TRUTH.dtype)
         self.messages: dict[str, int] = {}
 
     def _ros2(self, topic: str, mtype: MessageType) -> int:
@@ -89,8 +91,11 @@ class _Log:
             rec = slot["cycle"]
             t_ns = round(float(rec["t"]) * 1e9)
             self.add("/hil/cycle", cdr(rec), t_ns)
-            truth = slot["truth"] if slot["has_truth"] else None
-            if truth is not None:
+            truth = None
+            if slot["has_truth"]:
+                truth = self._truth
+                truth["cycle"], truth["position"] = rec["cycle"], slot["truth_position"]
+                truth["orientation"] = quaternion_wxyz(slot["truth_rotation"].reshape(3, 3))
                 self.add("/sim/tcp_truth", cdr(truth), t_ns)
             if int(rec["cycle"]) % VIZ_EVERY == 0:  # the 3D view, at 100 Hz
                 self.add("/viz/reference", pose_json(t_ns, rec["x_r"]), t_ns)
