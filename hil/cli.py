@@ -177,6 +177,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     from hil.log.report import format_report, read_report
 
     print(format_report(read_report(args.session)))
+    if args.plot:
+        from hil.log.plots import plot_session
+
+        for path in plot_session(Path(args.session), Path(args.plot)):
+            print(f"plot: {path}")
     return 0
 
 
@@ -353,6 +358,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "TCP in simulated sessions), and next to it the tracker's own view of "
                        "each trial. Reads only the file.")
     p.add_argument("session", metavar="SESSION.mcap", help="the session log")
+    p.add_argument("--plot", metavar="OUT.png", help="also draw the paper's views: position "
+                   "error, ILC input and path speed over time with the trials shaded (Fig. 5/7) "
+                   "into OUT.png, and the path with its deviation amplified 50x (Fig. 4) into "
+                   "OUT_3d.png")
     p.set_defaults(func=cmd_report)
 
     logs = sub.add_parser("log", help="session-log tools").add_subparsers(

@@ -380,10 +380,29 @@ class _Run:
             self.master.set_targets(list(self.model.gravity(q)))
 
     def _hold(self, q_ref: np.ndarray) -> np.ndarray | None:
+        """One cycle at rest at ``q_ref`` (the calibration), logged as trial −1."""
         q, qd, est = self._measure()
         zero = np.zeros_like(q_ref)
-        self._command(q, qd, q_ref, zero, zero, None)
+        command = self._command(q, qd, q_ref, zero, zero, None)
+        if self.recorder is not None:
+            lam = self.exp.calibration.lam
+            pose = self.truth() if self.truth is not None else None
+            self._record(-1, lam, 0.0, q_ref, q, qd, command, zero, q_ref - q,
+                         np.asarray(self.path.position(lam)), est, (False, False), pose)
         return est.position if est.valid else None
+
+    def _record(self, trial: int, lam: float, lam_d: float, q_ref: np.ndarray, q: np.ndarray,
+                qd: np.ndarray, command: np.ndarray, u: np.ndarray, e_q: np.ndarray,
+                x_r: np.ndarray, estimate: Estimate, ilc: tuple[bool, bool],
+                pose: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """This cycle's ``/hil/cycle`` record (and the truth); ilc = (learned, output on)."""
+        master = self.master
+        exchange = master.exchange
+        assert self.recorder is not None and exchange is not None
+        self.recorder.cycle(
+            master.clock.cycle, master.clock.now_ns(), trial, lam, lam_d, q_ref, q, qd,
+            command, u, e_q, x_r, estimate.position if estimate.valid else None,
+            (estimate.valid, *ilc), (master.clock.overruns, exchange.missing_total), pose)
 
     # -- the session ----------------------------------------------------------------------------
     def execute(self, master: Master, receiver: UdpTrackerSource, resampler: Resampler,
@@ -481,14 +500,8 @@ class _Run:
             u = ilc.step(sample.lam, sample.lam_d, e_q, qd_r - qd, learn, dt)
             command = self._command(q, qd, q_ref, qd_r, qdd_r, u)
             if self.recorder is not None:
-                master = self.master
-                assert master.exchange is not None
-                self.recorder.cycle(
-                    master.clock.cycle, master.clock.now_ns(), trial, sample.lam, sample.lam_d,
-                    q_ref, q, qd, command, u, e_q, x_r,
-                    estimate.position if estimate.valid else None,
-                    (estimate.valid, learn and ilc.learning, ilc.output),
-                    (master.clock.overruns, master.exchange.missing_total), pose)
+                self._record(trial, sample.lam, sample.lam_d, q_ref, q, qd, command, u, e_q,
+                             x_r, estimate, (learn and ilc.learning, ilc.output), pose)
 
     def _finish(self, index: int, rec: _Recorder, *, complete: bool) -> TrialResult:
         t = self.trials[index]

@@ -73,10 +73,17 @@ def test_the_session_log_holds_every_cycle_trial_and_table(learned: Learned) -> 
     res = learned.result
     assert res.log is not None and res.log.error is None and res.log.dropped == 0
     topics, _ = read_log(res.log.path)
-    cycles, truth = topics["/hil/cycle"], topics["/sim/tcp_truth"]
-    assert len(cycles) == len(truth) == sum(r.position.size for r in res.trials)
-    t = np.array([c.t for c in cycles])
-    assert (np.diff(t) > 0).all()  # one controller clock, every cycle once
+    every, truth = topics["/hil/cycle"], topics["/sim/tcp_truth"]
+    assert len(every) == len(truth)
+    # from the calibration on (trial −1, at rest) every cycle is logged, once, in order
+    assert np.all(np.diff([c.cycle for c in every]) == 1)
+    assert np.all(np.diff([c.t for c in every]) > 0)
+    calibration = [c for c in every if c.trial == -1]
+    assert calibration and all(c.lam_dot == 0 and not c.output for c in calibration)
+    assert every[0].trial == -1
+    cycles = [c for c in every if c.trial >= 0]
+    truth = [p for c, p in zip(every, truth, strict=True) if c.trial >= 0]
+    assert len(cycles) == sum(r.position.size for r in res.trials)
     # the logged reference and truth give back the trial figures
     x_r = np.array([c.x_r for c in cycles])
     x = np.array([p.position for p in truth])
@@ -150,6 +157,17 @@ def test_the_report_reads_the_figures_back_from_the_log(learned: Learned,
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"\x89MCAP0\r\n garbage")
     assert main(["report", str(bad)]) == 2
+    # the plots of a real session: the calibration's band first, the time from trial 0 on
+    from hil.log.plots import session_series
+
+    series = session_series(learned.result.log.path)
+    assert [b.index for b in series.trials] == [-1, 0, 1]
+    assert series.trials[0].end_s <= 0.0 == series.trials[1].start_s
+    for band, r in zip(series.trials[1:], learned.result.trials, strict=True):
+        assert band.max_mm == pytest.approx(r.max_mm, rel=1e-9)
+    out = tmp_path / "session.png"
+    assert main(["report", str(learned.result.log.path), "--plot", str(out)]) == 0
+    assert out.stat().st_size > 10_000 and (tmp_path / "session_3d.png").is_file()
 
 
 def test_the_learned_table_is_written_and_matches_the_path(learned: Learned) -> None:

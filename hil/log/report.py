@@ -3,13 +3,14 @@
 Reads ``/hil/trial`` (the figures on the true TCP in simulated sessions, Table II columns) and,
 from ``/hil/cycle``, the tracker's own view of each trial: max and RMS of |x_r − x̂| over the
 cycles with a valid estimate. The CDR messages are read straight into the records' numpy dtypes
-(``hil/log/records.py``); a message of another layout is refused.
+(``hil/log/records.py``); a message of another layout is refused. ``read_log`` is that reading,
+for any topics (the plots of ``hil/log/plots.py`` use it too).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,27 +57,55 @@ def _records(messages: Iterator[bytes], mtype: MessageType, topic: str) -> np.nd
     return np.frombuffer(bytes(body), mtype.dtype)
 
 
-def read_report(path: str | Path) -> SessionReport:
-    """The trials of the session log ``path``; ConfigError if it is not one."""
+def read_log(path: str | Path, topics: Mapping[str, MessageType]
+             ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, str]]]:
+    """The records of ``topics`` in the session log ``path`` and its metadata.
+
+    Returns:
+        (topic → records of its ``MessageType.dtype`` in log-time order, an empty array if the
+        topic has no message; metadata record name → its key/value map).
+
+    Raises:
+        ConfigError: not a readable MCAP file, or a message of another layout.
+    """
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     path = Path(path)
+    raw: dict[str, list[bytes]] = {topic: [] for topic in topics}
+    times: dict[str, list[int]] = {topic: [] for topic in topics}
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
-            raw: dict[str, list[bytes]] = {"/hil/trial": [], "/hil/cycle": []}
+            # file order, sorted below: the reader's own log-time merge costs twice the time
             for _, channel, message in reader.iter_messages(topics=list(raw),
-                                                            log_time_order=True):
+                                                            log_time_order=False):
                 raw[channel.topic].append(bytes(message.data))
+                times[channel.topic].append(message.log_time)
             meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     except (OSError, McapError, ValueError) as exc:
         raise ConfigError(f"{path}: not a readable session log: {exc}") from exc
-    if not raw["/hil/trial"]:
+    records = {}
+    for topic, mtype in topics.items():
+        try:
+            found = _records(iter(raw[topic]), mtype, topic)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from exc
+        log_time = np.asarray(times[topic], np.uint64)
+        if np.any(log_time[1:] < log_time[:-1]):  # stable: equal times keep the file's order
+            found = found[np.argsort(log_time, kind="stable")]
+        records[topic] = found
+    return records, meta
+
+
+def read_report(path: str | Path) -> SessionReport:
+    """The trials of the session log ``path``; ConfigError if it is not one."""
+    path = Path(path)
+    records, meta = read_log(path, {"/hil/trial": TRIAL, "/hil/cycle": CYCLE})
+    trials, cycles = records["/hil/trial"], records["/hil/cycle"]
+    if not trials.size:
         raise ConfigError(f"{path}: no /hil/trial messages: not a session log, or the session "
                           "ended before its first trial did")
-    trials = _records(iter(raw["/hil/trial"]), TRIAL, "/hil/trial")
-    cycles = _records(iter(raw["/hil/cycle"]), CYCLE, "/hil/cycle")
     rows = []
     for t in trials:
         mine = cycles[(cycles["trial"] == t["index"]) & (cycles["tracker_valid"] != 0)]
