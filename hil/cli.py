@@ -138,12 +138,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.table_out}: its folder does not exist")
     listen = _address(args.tracker_listen, "--tracker-listen", port_required=True)
     log = None if args.no_log else _log_file(args.log, experiment.name)
+    live = None
+    if args.live is not None:
+        host, port = _address(args.live, "--live", port_required=True)
+        if not port:
+            raise ConfigError(f"--live {args.live!r}: give the port Foxglove connects to "
+                              "(1..65535), e.g. 127.0.0.1:8765")
+        live = (host or "127.0.0.1", port)
     options = SessionOptions(
         experiment, profile=args.profile, seed=args.seed,
         table_in=Path(args.ilc_table) if args.ilc_table else None,
         table_out=Path(args.table_out) if args.table_out else None, trials=args.trials,
         embedded=not args.external, tracker_listen=(listen[0], listen[1] or 0),
-        realtime=args.realtime, placement=args.placement, log=log)
+        realtime=args.realtime, placement=args.placement, log=log, live=live)
     result = run_session(cabinet, options, say=lambda s: print(s, flush=True))
     if result.trials:
         print(format_table(result.trials))
@@ -346,6 +353,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="FILE", help="session log (MCAP; open it in Foxglove or "
                    "read it with the mcap reader); default sessions/PLAN-DATE-TIME.mcap")
     p.add_argument("--no-log", action="store_true", help="write no session log")
+    p.add_argument("--live", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
+                   help="also serve the session's topics live on Foxglove's WebSocket protocol "
+                        "(from the logger process: the control cycle does not wait for it); "
+                        "default 127.0.0.1:8765; open ws://HOST:PORT in Foxglove")
     p.add_argument("--placement", choices=("controller", "drive"), default="controller",
                    help="where the cascade (4)-(9) is closed: 'controller' (drives in CST, "
                         "Fig. 2 of the paper; default) or 'drive' (drives in CSP with velocity "

@@ -97,6 +97,7 @@ class SessionOptions:
         realtime: pace SYNC on the wall clock (absolute deadlines, overruns counted).
         placement: where the cascade is closed, ``controller`` (CST) or ``drive`` (CSP).
         log: write the session log (MCAP, ``hil/log``) to this file.
+        live: also serve the log's topics on Foxglove's WebSocket protocol at (host, port).
     """
 
     experiment: Experiment
@@ -110,6 +111,7 @@ class SessionOptions:
     realtime: bool = False
     placement: str = "controller"
     log: FilePath | None = None
+    live: tuple[str, int] | None = None
 
 
 #: Where the cascade is closed (see the module docstring).
@@ -183,8 +185,13 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
     cabinet = placed_cabinet(cabinet, options.placement)
     check_budget(cabinet.budget())  # the placement's PDOs, before anything is sent
     log = None
-    if options.log is not None:
-        log = SessionLog(options.log)  # the logger boots while the cabinet comes up
+    if options.live is not None and options.log is None:
+        raise ConfigError("the live view is served by the session logger: it needs a log "
+                          "(drop --no-log)")
+    if options.log is not None:  # the logger boots while the cabinet comes up
+        log = SessionLog(options.log, live=options.live)
+        if options.live is not None:
+            say(f"live view: ws://{options.live[0]}:{options.live[1]} (open it in Foxglove)")
         _describe(log, exp, cabinet, robot, path, options)
     run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say, log)
     try:

@@ -74,7 +74,9 @@ class SessionLog:
     """The controller's side of a session log (one per session; ``close`` ends it)."""
 
     def __init__(self, path: str | os.PathLike[str], *, capacity: int = 16_384,
-                 flush_s: float = 0.5) -> None:
+                 flush_s: float = 0.5, live: tuple[str, int] | None = None) -> None:
+        """``live``: also serve the topics on Foxglove's WebSocket protocol at (host, port)
+        (``hil/log/live.py``)."""
         self.path = Path(path)
         if not self.path.parent.is_dir():
             raise ConfigError(f"{self.path}: its folder does not exist")
@@ -82,7 +84,8 @@ class SessionLog:
         self._tracker = Ring.create(TRACKER_SLOT, capacity)
         self._process = subprocess.Popen(
             [sys.executable, "-m", "hil.log.writer", self._ring.name, self._tracker.name,
-             str(capacity), str(self.path), str(flush_s)],
+             str(capacity), str(self.path), str(flush_s),
+             f"{live[0]}:{live[1]}" if live is not None else ""],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=_child_env())
         self._outbox: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
         self._feeder = threading.Thread(target=self._feed, name="hil-log-feeder", daemon=True)

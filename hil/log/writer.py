@@ -1,4 +1,4 @@
-"""The logger process: ``python -m hil.log.writer RING TRACKER_RING CAPACITY FILE FLUSH_S``.
+"""The logger process: ``python -m hil.log.writer RING TRACKER_RING CAPACITY FILE FLUSH_S [LIVE]``.
 
 Started by ``hil.log.logger.SessionLog``. It attaches to the session's shared-memory rings,
 reads sparse frames (``hil.log.logger.frame``) from stdin on a thread, and writes the MCAP file:
@@ -21,6 +21,7 @@ from typing import Any, BinaryIO
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from hil.log.live import ChannelSpec, LiveView
 from hil.log.logger import SLOT, TRACKER_SLOT
 from hil.log.records import (
     CYCLE,
@@ -30,7 +31,6 @@ from hil.log.records import (
     TCP_TRUTH,
     TRACKER_RAW,
     TRIAL,
-    MessageType,
     cdr,
     pose_json,
     quaternion_wxyz,
@@ -53,38 +53,44 @@ def read_frames(stream: BinaryIO, out: queue.SimpleQueue[tuple[dict[str, Any], b
     out.put((_EOF, b""))
 
 
-class _Log:
-    """The MCAP file and its channels."""
+def channel_specs() -> list[ChannelSpec]:
+    """Every topic of a session log: (topic, schema name, schema encoding, schema, encoding)."""
+    ros2 = [(topic, m.name, "ros2msg", m.schema, "cdr") for topic, m in
+            (("/hil/cycle", CYCLE), ("/sim/tcp_truth", TCP_TRUTH), ("/hil/trial", TRIAL),
+             ("/tracker/raw", TRACKER_RAW))]
+    json_topics = [("/hil/events", "foxglove.Log", LOG_SCHEMA),
+                   ("/drives/status", "hil.DriveStatus", DRIVE_STATUS_SCHEMA)]
+    json_topics += [(topic, "foxglove.PoseInFrame", POSE_SCHEMA) for topic in VIZ_TOPICS]
+    return ros2 + [(topic, name, "jsonschema", schema, "json")
+                   for topic, name, schema in json_topics]
 
-    def __init__(self, stream: BinaryIO) -> None:
+
+class _Log:
+    """The MCAP file and its channels (and the live view, if any)."""
+
+    def __init__(self, stream: BinaryIO, live: LiveView | None = None) -> None:
         self.writer = Writer(stream, chunk_size=4 * 1024 * 1024,
                              compression=CompressionType.ZSTD)
         self.writer.start(profile="ros2", library="hil-bridge")
-        self.channels = {topic: self._ros2(topic, mtype) for topic, mtype in
-                         (("/hil/cycle", CYCLE), ("/sim/tcp_truth", TCP_TRUTH),
-                          ("/hil/trial", TRIAL), ("/tracker/raw", TRACKER_RAW))}
-        for topic, name, schema in (("/hil/events", "foxglove.Log", LOG_SCHEMA),
-                                    ("/drives/status", "hil.DriveStatus",
-                                     DRIVE_STATUS_SCHEMA)):
-            sid = self.writer.register_schema(name, "jsonschema", schema.encode())
-            self.channels[topic] = self.writer.register_channel(topic, "json", sid)
-        pose = self.writer.register_schema("foxglove.PoseInFrame", "jsonschema",
-                                           POSE_SCHEMA.encode())
-        for topic in VIZ_TOPICS:
-            self.channels[topic] = self.writer.register_channel(topic, "json", pose)
+        self.channels: dict[str, int] = {}
+        schemas: dict[str, int] = {}
+        for topic, name, schema_encoding, schema, encoding in channel_specs():
+            if name not in schemas:
+                schemas[name] = self.writer.register_schema(name, schema_encoding,
+                                                            schema.encode())
+            self.channels[topic] = self.writer.register_channel(topic, encoding, schemas[name])
+        self.live = live
         self.sequence = dict.fromkeys(self.channels, 0)
         self._truth = np.zeros((), TCP_TRUTH.dtype)
         self.messages: dict[str, int] = {}
-
-    def _ros2(self, topic: str, mtype: MessageType) -> int:
-        schema = self.writer.register_schema(mtype.name, "ros2msg", mtype.schema.encode())
-        return int(self.writer.register_channel(topic, "cdr", schema))
 
     def add(self, topic: str, data: bytes, time_ns: int) -> None:
         self.writer.add_message(self.channels[topic], log_time=time_ns, data=data,
                                 publish_time=time_ns, sequence=self.sequence[topic])
         self.sequence[topic] += 1
         self.messages[topic] = self.messages.get(topic, 0) + 1
+        if self.live is not None:
+            self.live.log(topic, data, time_ns)
 
     def slots(self, slots: np.ndarray) -> None:
         for slot in slots:
@@ -122,10 +128,10 @@ class _Log:
 
 
 def write(ring: Ring, tracker: Ring, path: str, flush_s: float,
-          inbox: queue.SimpleQueue[Any]) -> dict[str, int]:
+          inbox: queue.SimpleQueue[Any], live: LiveView | None = None) -> dict[str, int]:
     """Write the file until finished or stdin ends; the messages per topic."""
     with open(path, "wb") as stream:
-        log = _Log(stream)
+        log = _Log(stream, live)
         finished = ended = False
         last_flush = time.monotonic()
         while True:
@@ -156,18 +162,25 @@ def write(ring: Ring, tracker: Ring, path: str, flush_s: float,
 def main(argv: list[str]) -> int:
     ring_name, tracker_name, capacity = argv[0], argv[1], int(argv[2])
     path, flush_s = argv[3], float(argv[4])
+    live_at = argv[5] if len(argv) > 5 else ""  # HOST:PORT of the live view, or empty
     messages: dict[str, int] = {}
     error = None
     inbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
     threading.Thread(target=read_frames, args=(sys.stdin.buffer, inbox), daemon=True).start()
+    live = None
     try:
+        if live_at:
+            host, _, port = live_at.rpartition(":")
+            live = LiveView(host, int(port), channel_specs())
         ring = Ring.attach(ring_name, SLOT, capacity)
         tracker = Ring.attach(tracker_name, TRACKER_SLOT, capacity)
         try:
-            messages = write(ring, tracker, path, flush_s, inbox)
+            messages = write(ring, tracker, path, flush_s, inbox, live)
         finally:
             ring.release()
             tracker.release()
+            if live is not None:
+                live.stop()
     except Exception as exc:  # the reason goes back to the controller
         error = f"{type(exc).__name__}: {exc}"
     print(json.dumps({"messages": messages, "error": error}), flush=True)
