@@ -127,3 +127,29 @@ def test_the_live_view_advertises_every_topic_and_streams_cycles(tmp_path: Path)
         client.close()
         summary = log.close()
     assert summary.error is None and summary.messages["/hil/cycle"] == 200
+
+
+def test_the_shipped_foxglove_layout_is_current_and_names_real_fields() -> None:
+    """hil/log/layouts/session.json is what hil/log/layout.py builds, and every message path
+    in it names a topic the log has and a field of that topic's message."""
+    import re
+
+    from hil.log import layout
+    from hil.log.records import CYCLE as cycle_type
+    from hil.log.writer import channel_specs
+
+    assert layout.SHIPPED.read_text() == layout.build() + "\n", "run python -m hil.log.layout"
+    specs = {topic: (name, schema) for topic, name, _, schema, _ in channel_specs()}
+    text = layout.SHIPPED.read_text()
+    for path in layout.message_paths():
+        assert json.dumps(path)[1:-1] in text
+        topic, field = re.fullmatch(r"(/[a-z_/]+)(?:\{[^}]*\})?\.([a-z_]+)(?:\[\d\])?",
+                                    path).groups()
+        assert topic in specs, path
+        name, schema = specs[topic]
+        if name == cycle_type.name:
+            assert field in cycle_type.dtype.names, path
+        else:
+            assert f'"{field}"' in schema, path
+    for topic in ("/viz/reference", "/viz/measured", "/viz/truth", "/hil/events"):
+        assert f'"{topic}"' in text and topic in specs
