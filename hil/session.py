@@ -376,15 +376,25 @@ class _Run:
         return command
 
     def _hold_where_enabled(self) -> None:
-        """While the drives enable: hold each axis where it is against gravity."""
+        """While the drives enable: hold each axis where it is against gravity (logged as
+        trial −2)."""
         if self.log is not None:
             self._log_drive_states(self.master.clock.now_ns())
         q = np.asarray(self.master.positions())
+        gravity = self.model.gravity(q)
         if self.options.placement == "drive":
+            command = q
             self.master.set_targets(list(q))
-            self.master.set_feedforward(torques=list(self.model.gravity(q)))
+            self.master.set_feedforward(torques=list(gravity))
         else:
-            self.master.set_targets(list(self.model.gravity(q)))
+            command = gravity
+            self.master.set_targets(list(gravity))
+        if self.recorder is not None:
+            zero = np.zeros_like(q)
+            pose = self.truth() if self.truth is not None else None
+            self._record(-2, 0.0, 0.0, q, q, np.asarray(self.master.velocities()), command,
+                         zero, zero, np.asarray(self.path.position(0.0)), None, (False, False),
+                         pose)
 
     def _hold(self, q_ref: np.ndarray) -> np.ndarray | None:
         """One cycle at rest at ``q_ref`` (the calibration), logged as trial −1."""
@@ -395,21 +405,23 @@ class _Run:
             lam = self.exp.calibration.lam
             pose = self.truth() if self.truth is not None else None
             self._record(-1, lam, 0.0, q_ref, q, qd, command, zero, q_ref - q,
-                         np.asarray(self.path.position(lam)), est, (False, False), pose)
+                         np.asarray(self.path.position(lam)),
+                         est.position if est.valid else None, (False, False), pose)
         return est.position if est.valid else None
 
     def _record(self, trial: int, lam: float, lam_d: float, q_ref: np.ndarray, q: np.ndarray,
                 qd: np.ndarray, command: np.ndarray, u: np.ndarray, e_q: np.ndarray,
-                x_r: np.ndarray, estimate: Estimate, ilc: tuple[bool, bool],
+                x_r: np.ndarray, x: np.ndarray | None, ilc: tuple[bool, bool],
                 pose: tuple[np.ndarray, np.ndarray] | None) -> None:
-        """This cycle's ``/hil/cycle`` record (and the truth); ilc = (learned, output on)."""
+        """This cycle's ``/hil/cycle`` record (and the truth): x the tracker's estimate (None:
+        invalid); ilc = (learned, output on)."""
         master = self.master
         exchange = master.exchange
         assert self.recorder is not None and exchange is not None
         self.recorder.cycle(
             master.clock.cycle, master.clock.now_ns(), trial, lam, lam_d, q_ref, q, qd,
-            command, u, e_q, x_r, estimate.position if estimate.valid else None,
-            (estimate.valid, *ilc), (master.clock.overruns, exchange.missing_total), pose)
+            command, u, e_q, x_r, x, (x is not None, *ilc),
+            (master.clock.overruns, exchange.missing_total), pose)
 
     # -- the session ----------------------------------------------------------------------------
     def execute(self, master: Master, receiver: UdpTrackerSource, resampler: Resampler,
@@ -508,7 +520,8 @@ class _Run:
             command = self._command(q, qd, q_ref, qd_r, qdd_r, u)
             if self.recorder is not None:
                 self._record(trial, sample.lam, sample.lam_d, q_ref, q, qd, command, u, e_q,
-                             x_r, estimate, (learn and ilc.learning, ilc.output), pose)
+                             x_r, estimate.position if estimate.valid else None,
+                             (learn and ilc.learning, ilc.output), pose)
 
     def _finish(self, index: int, rec: _Recorder, *, complete: bool) -> TrialResult:
         t = self.trials[index]

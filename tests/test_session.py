@@ -75,12 +75,18 @@ def test_the_session_log_holds_every_cycle_trial_and_table(learned: Learned) -> 
     topics, _ = read_log(res.log.path)
     every, truth = topics["/hil/cycle"], topics["/sim/tcp_truth"]
     assert len(every) == len(truth)
-    # from the calibration on (trial −1, at rest) every cycle is logged, once, in order
-    assert np.all(np.diff([c.cycle for c in every]) == 1)
+    # from the calibration on (trial −1) every cycle is logged, once, in order; while the
+    # drives enable (−2) every cycle but the one that finds them all enabled (the master's
+    # run_until sends nothing in it)
+    numbers = np.array([c.cycle for c in every])
+    first = next(i for i, c in enumerate(every) if c.trial == -1)
+    assert np.all(np.diff(numbers[first:]) == 1) and np.all(np.diff(numbers[:first]) >= 1)
     assert np.all(np.diff([c.t for c in every]) > 0)
+    enabling = [c for c in every if c.trial == -2]
     calibration = [c for c in every if c.trial == -1]
-    assert calibration and all(c.lam_dot == 0 and not c.output for c in calibration)
-    assert every[0].trial == -1
+    assert enabling and calibration
+    assert all(c.lam_dot == 0 and not c.output for c in enabling + calibration)
+    assert every[0].trial == -2 and every[len(enabling)].trial == -1
     cycles = [c for c in every if c.trial >= 0]
     truth = [p for c, p in zip(every, truth, strict=True) if c.trial >= 0]
     assert len(cycles) == sum(r.position.size for r in res.trials)
@@ -161,9 +167,9 @@ def test_the_report_reads_the_figures_back_from_the_log(learned: Learned,
     from hil.log.plots import session_series
 
     series = session_series(learned.result.log.path)
-    assert [b.index for b in series.trials] == [-1, 0, 1]
-    assert series.trials[0].end_s <= 0.0 == series.trials[1].start_s
-    for band, r in zip(series.trials[1:], learned.result.trials, strict=True):
+    assert [b.index for b in series.trials] == [-2, -1, 0, 1]
+    assert series.trials[1].end_s <= 0.0 == series.trials[2].start_s
+    for band, r in zip(series.trials[2:], learned.result.trials, strict=True):
         assert band.max_mm == pytest.approx(r.max_mm, rel=1e-9)
     out = tmp_path / "session.png"
     assert main(["report", str(learned.result.log.path), "--plot", str(out)]) == 0
