@@ -37,6 +37,7 @@ import can
 
 from drivers.cabinet import CYCLIC_MODES
 from drivers.canopen import cia402, cob, emcy, nmt
+from drivers.canopen.bus import frame
 from drivers.canopen.cia402 import Mode, State
 from drivers.canopen.eds import Dictionary
 from drivers.canopen.objects import (
@@ -88,18 +89,13 @@ _SW_FOLLOWS = int(cia402.StatusBit.MODE_SPECIFIC_12)  # the drive follows the co
 _SW_FOLLOWING_ERROR = int(cia402.StatusBit.MODE_SPECIFIC_13)  # following error (CSP)
 
 # The cycle's enum members as module constants: a lookup such as ``Mode.CSP`` costs about as
-# much as a function call in Python 3.11, and a step makes dozens. The predicates of cia402 and
-# nmt that the cycle evaluates are spelled out on them (each named in a comment).
+# much as a function call in Python 3.11, and a step makes dozens. The CiA 402 and NMT
+# predicates stay cia402's and nmt's own (one table for master and drive).
 _CSP, _CSV, _CST = Mode.CSP, Mode.CSV, Mode.CST
 _ENABLED, _FAULT = State.OPERATION_ENABLED, State.FAULT
 _STOPPING = frozenset({State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE})
-_NMT_OPERATIONAL = nmt.NmtState.OPERATIONAL
 
 _MODES = {int(m): m for m in Mode}
-#: per state: the statusword bits kept outside the state's pattern, and the pattern
-#: (``cia402.encode_state`` without its range check: the bits are the 16-bit flags above)
-_STATUS_WORDS = {state: (~mask & cia402.WORD_MASK, value)
-                 for state, (mask, value) in cia402.STATUS_PATTERNS.items()}
 
 
 @dataclass
@@ -182,12 +178,6 @@ class _Frame(can.Message):
             is_error_frame=self.is_error_frame, channel=channel,
             dlc=self.dlc, data=bytearray(self.data), is_fd=self.is_fd, is_rx=self.is_rx,
             bitrate_switch=self.bitrate_switch, error_state_indicator=self.error_state_indicator)
-
-
-def _frame(can_id: int, data: bytes, fd: bool = False) -> can.Message:
-    """A base-format data frame; FD frames use bit-rate switching."""
-    return _Frame(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd,
-                  bitrate_switch=fd)
 
 
 @dataclass
@@ -420,12 +410,12 @@ class VirtualDrive:
         p = self._params()
         self._supervise(p)
         self._sample(p)
-        if self.nmt_state is _NMT_OPERATIONAL:  # nmt.pdo_allowed
+        if nmt.pdo_allowed(self.nmt_state):
             syncs, values = self.counters.syncs, self.store.values
             for tpdo in self._tpdos:
                 if syncs % tpdo.every == 0:
                     data = tpdo.codec.pack(tpdo.read(values))
-                    self._send(_frame(tpdo.codec.cob_id, data, self.fd))
+                    self._send(frame(tpdo.codec.cob_id, data, self.fd, kind=_Frame))
 
     def _command(self, p: _Parameters) -> AxisCommand:
         command = self._setpoint(p)
@@ -461,7 +451,7 @@ class VirtualDrive:
             return self._stopping_command(p)
         self._stop_velocity, self._hold = None, None
         mode = _mode(p.mode)
-        if state is not _ENABLED:  # not cia402.follows_setpoint
+        if not cia402.follows_setpoint(state):
             return AxisCommand(mode, False, a.position, 0.0, 0.0)
         cpr, rated = p.counts_per_rad, p.rated_torque
         store = self.store.values
@@ -507,7 +497,7 @@ class VirtualDrive:
         return min(max(target, p.position_min), p.position_max)
 
     def _supervise(self, p: _Parameters) -> None:
-        if self.state is not _ENABLED:  # not cia402.follows_setpoint
+        if not cia402.follows_setpoint(self.state):
             self._fe_since_ns = None
             return
         cpr = p.counts_per_rad
@@ -542,17 +532,16 @@ class VirtualDrive:
     def _statusword(self, p: _Parameters) -> int:
         state = self.state
         bits = _SW_REMOTE
-        if state in cia402.TORQUE_STATES:  # cia402.produces_torque
+        if cia402.produces_torque(state):
             bits |= _SW_VOLTAGE_ENABLED
         if p.mode == _CSP \
                 and not p.position_min <= self.store.get_int(TARGET_POSITION) <= p.position_max:
             bits |= _SW_INTERNAL_LIMIT
-        if state is _ENABLED:  # cia402.follows_setpoint
+        if cia402.follows_setpoint(state):
             bits |= _SW_FOLLOWS
         if self._fe_since_ns is not None:
             bits |= _SW_FOLLOWING_ERROR
-        keep, pattern = _STATUS_WORDS[state]
-        return (bits & keep) | pattern
+        return cia402.encode_state(state, bits)
 
     # -- state machine and faults ---------------------------------------------------------------
     def _step_402(self, controlword: int, p: _Parameters) -> None:
@@ -605,7 +594,7 @@ class VirtualDrive:
         self._send_frame(cob.emcy(self.node_id), emcy.encode(code, register, vendor))
 
     def _send_frame(self, can_id: int, data: bytes) -> None:
-        self._send(_frame(can_id, data))
+        self._send(frame(can_id, data, kind=_Frame))
 
     # -- time -----------------------------------------------------------------------------
     def tick(self, now_ns: int) -> None:

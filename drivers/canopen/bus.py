@@ -36,7 +36,9 @@ def open_bus(config: BusConfig, **overrides: Any) -> can.BusABC:
             f"cannot open CAN bus {config.interface}:{config.channel}: {exc}") from exc
 
 
-def frame(can_id: int, data: bytes, fd: bool = False) -> can.Message:
-    """A base-format data frame; FD frames use bit-rate switching."""
-    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd,
-                       bitrate_switch=fd)
+def frame(can_id: int, data: bytes, fd: bool = False, *,
+          kind: type[can.Message] = can.Message) -> can.Message:
+    """A base-format data frame; FD frames use bit-rate switching. ``kind``: a subclass of
+    ``can.Message`` to build (the virtual drive's is cheap to deep-copy)."""
+    return kind(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd,
+                bitrate_switch=fd)

@@ -121,16 +121,6 @@ class SessionLog:
     def publish(self) -> None:
         self._ring.publish()
 
-    def pack(self, packer: struct.Struct, *values: object) -> bool:
-        """Pack one whole slot with ``packer`` (a ``SLOT`` layout) and publish it: the cheap
-        way to log a cycle. False if the ring was full (counted)."""
-        offset = self._ring.claim_offset()
-        if offset is None:
-            return False
-        packer.pack_into(self._ring.buffer, offset, *values)
-        self._ring.publish()
-        return True
-
     def tracker_sample(self, t_device: int, t_arrival: int, sender_id: int, sequence: int,
                        position: Sequence[float], sigma: Sequence[float], status: int) -> bool:
         """One tracker sample (``/tracker/raw``); False if its ring was full (counted)."""

@@ -58,9 +58,10 @@ def describe_session(log: SessionLog, fields: Mapping[str, str],
 
 class CycleRecorder:
     """Writes one ``/hil/cycle`` record (and the truth) per cycle straight into the log's ring:
-    the 47 float fields (λ … e, contiguous in the record) with one numpy call into a view of
-    the slot, the rest with three ``struct.pack_into``: a handful of steps, since each one
-    costs a cold start in a paced cycle."""
+    the 47 float fields (λ … e, contiguous in the record) and the truth (position, rotation
+    matrix) with one numpy call each into views of the slots, the integers and flags with two
+    ``struct.pack_into``: a handful of steps, since each one costs a cold start in a paced
+    cycle."""
 
     _FLOATS = ("lam", "e")  # the first and last of the contiguous float64 fields
 
