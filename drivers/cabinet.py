@@ -43,6 +43,13 @@ from drivers.tomlfile import only_keys, read_toml
 BUILTIN_EDS = "builtin:hil_virtual_drive"
 
 
+def builtin_eds() -> tuple[str, ...]:
+    """Names of the EDS files shipped with hil-bridge (``eds = "builtin:NAME"``)."""
+    folder = resources.files("drivers.canopen") / "eds"
+    return tuple(sorted(p.name.removesuffix(".eds") for p in folder.iterdir()
+                        if p.name.endswith(".eds")))
+
+
 def shared_rpdo_cob_id(number: int) -> int:
     """COB-ID of shared RPDO ``number`` (1..4): 0x200, 0x300, 0x400, 0x500, RPDOn "of node 0"."""
     return cob.rpdo(number, 0)
@@ -194,11 +201,24 @@ _AXIS_KEYS = {f for f in AxisConfig.__dataclass_fields__}
 
 
 def load_cabinet(path: str | Path, *, check_bus_load: bool = True) -> CabinetConfig:
-    """Read and validate a cabinet file; ConfigError names the file and the key."""
+    """Read and validate a cabinet file; ConfigError names the file and the key.
+
+    ``check_bus_load``: also the checks that need the drives' EDS files: the PDO layout against
+    the bus budget, and every commissioning value against its object's data type and limits
+    (``hil scan`` and ``hil bus-load`` skip them)."""
     path = Path(path)
     cabinet = parse_cabinet(read_toml(path, "cabinet file"), source=path)
     if check_bus_load:
-        check_budget(cabinet.budget())
+        from drivers.canopen.commissioning import commissioning_plan  # needs the EDS
+        from drivers.canopen.layout import axis_layouts
+
+        try:
+            check_budget(cabinet.budget())
+            commissioning_plan(cabinet, axis_layouts(cabinet))
+        except ConfigError as exc:
+            if str(path) in str(exc):
+                raise
+            raise ConfigError(f"{path}: {exc}") from None  # the file the user gave
     return cabinet
 
 
@@ -240,12 +260,20 @@ def _number(raw: Mapping[str, Any], key: str, where: str, default: Any, *, low: 
         raise ConfigError(f"{where}: {key} must be {'an integer' if integer else 'a number'}, "
                           f"got {value!r}")
     number = float(cast(float, value))
+    if not math.isfinite(number):  # TOML has inf and nan; no key of a cabinet takes them
+        raise ConfigError(f"{where}: {key} must be finite, got {value!r}")
     if low is not None and (number <= low if exclusive_low else number < low):
         relation = ">" if exclusive_low else ">="
         raise ConfigError(f"{where}: {key} = {value} must be {relation} {low}")
     if high is not None and number > high:
         raise ConfigError(f"{where}: {key} = {value} must be <= {high}")
     return value
+
+
+#: python-can keyword arguments that [bus] options may not set: the bus's own keys, and the
+#: ones that would read a python-can configuration file instead of this one.
+_BUS_OWN_OPTIONS = frozenset({"interface", "bustype", "channel", "fd", "bitrate",
+                              "data_bitrate", "context", "config_context", "ignore_config"})
 
 
 def _parse_bus(raw: Mapping[str, Any], where: str) -> BusConfig:
@@ -274,6 +302,10 @@ def _parse_bus(raw: Mapping[str, Any], where: str) -> BusConfig:
     options = raw.get("options", {})
     if not isinstance(options, Mapping):
         raise ConfigError(f"{where}: options must be a table of python-can keyword arguments")
+    taken = sorted(set(options) & _BUS_OWN_OPTIONS)
+    if taken:  # an option would silently replace what [bus] (or --interface/--channel) says
+        raise ConfigError(f"{where}: options.{taken[0]} is not allowed: set it in [bus] itself "
+                          f"(options may not set {', '.join(sorted(_BUS_OWN_OPTIONS))})")
     return BusConfig(
         interface=raw["interface"], channel=raw["channel"], bitrate=bitrate, fd=fd,
         data_bitrate=data_bitrate,
@@ -316,10 +348,11 @@ def _parse_axis(raw: Mapping[str, Any], bus: BusConfig, where: str) -> AxisConfi
         raise ConfigError(f"{where}: direction = {direction!r}; allowed: 1, -1")
     limits = raw.get("position_limits", [-math.pi, math.pi])
     if (not isinstance(limits, list) or len(limits) != 2
-            or not all(isinstance(v, int | float) for v in limits)
+            or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                       and math.isfinite(v) for v in limits)
             or float(limits[0]) >= float(limits[1])):
-        raise ConfigError(f"{where}: position_limits must be [min, max] in rad with min < max, "
-                          f"got {limits!r}")
+        raise ConfigError(f"{where}: position_limits must be [min, max] in rad, finite, with "
+                          f"min < max, got {limits!r}")
     gear = _number(raw, "gear_ratio", where, 100.0)
     if gear == 0:
         raise ConfigError(f"{where}: gear_ratio must not be 0")
@@ -328,13 +361,17 @@ def _parse_axis(raw: Mapping[str, Any], bus: BusConfig, where: str) -> AxisConfi
     if not isinstance(plant, str):
         raise ConfigError(f"{where}: plant must be a string")
     eds = raw.get("eds", BUILTIN_EDS)
-    if not isinstance(eds, str):
+    if not isinstance(eds, str) or not eds:
         raise ConfigError(f"{where}: eds must be a path or 'builtin:NAME'")
+    if eds.startswith("builtin:") and eds.removeprefix("builtin:") not in builtin_eds():
+        raise ConfigError(f"{where}: eds = {eds!r}; allowed: a path to an EDS file, or "
+                          f"{', '.join(f'builtin:{n}' for n in builtin_eds())}")
     gains = raw.get("servo_gains")
     if gains is not None and (not isinstance(gains, list) or len(gains) != 3 or not all(
-            isinstance(g, int | float) and not isinstance(g, bool) and g >= 0 for g in gains)):
+            isinstance(g, int | float) and not isinstance(g, bool) and 0 <= g < math.inf
+            for g in gains)):
         raise ConfigError(f"{where}: servo_gains must be [K_p (1/s), K_pv (N·m·s/rad), "
-                          f"K_iv (N·m/rad)], each >= 0, got {gains!r}")
+                          f"K_iv (N·m/rad)], each finite and >= 0, got {gains!r}")
     rpdos = _parse_pdos(raw.get("rpdos"), _RPDO_BY_MODE[mode], bus, f"{where}: rpdos", rx=True)
     tpdos = _parse_pdos(raw.get("tpdos"), None, bus, f"{where}: tpdos", rx=False)
     return AxisConfig(

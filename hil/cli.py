@@ -145,12 +145,18 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--live {args.live!r}: give the port Foxglove connects to "
                               "(1..65535), e.g. 127.0.0.1:8765")
         live = (host or "127.0.0.1", port)
+    faults: tuple[object, ...] = ()
+    if args.fault:
+        from sim_target.faults import parse_fault_arg
+
+        faults = tuple(parse_fault_arg(text) for text in args.fault)
     options = SessionOptions(
         experiment, profile=args.profile, seed=args.seed,
         table_in=Path(args.ilc_table) if args.ilc_table else None,
         table_out=Path(args.table_out) if args.table_out else None, trials=args.trials,
         embedded=not args.external, tracker_listen=(listen[0], listen[1] or 0),
-        realtime=args.realtime, placement=args.placement, log=log, live=live)
+        realtime=args.realtime, placement=args.placement, log=log, live=live, faults=faults,
+        recover=args.recover)
     result = run_session(cabinet, options, say=lambda s: print(s, flush=True))
     if result.trials:
         print(format_table(result.trials))
@@ -163,7 +169,11 @@ def cmd_run(args: argparse.Namespace) -> int:
               f"{result.log.dropped} cycle records, {result.log.tracker_dropped} tracker "
               "samples)" + (f"; error: {result.log.error}" if result.log.error else ""))
     if result.stopped:
-        print(f"hil run: stopped: {result.stopped}", file=sys.stderr)
+        at = result.stopped_s or 0.0
+        rest = (f"every drive at rest {1e3 * (result.halted_s - at):.0f} ms later"
+                if result.halted_s is not None else "the drives did not all report rest "
+                "within 2 s")
+        print(f"hil run: stopped at {at:.3f} s: {result.stopped} ({rest})", file=sys.stderr)
         return EXIT_FAULT
     return EXIT_INTERRUPTED if result.interrupted else 0
 
@@ -357,6 +367,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also serve the session's topics live on Foxglove's WebSocket protocol "
                         "(from the logger process: the control cycle does not wait for it); "
                         "default 127.0.0.1:8765; open ws://HOST:PORT in Foxglove")
+    p.add_argument("--fault", action="append", metavar="KIND@WHEN[,KEY=VALUE...]",
+                   help="inject a fault into the embedded cabinet or tracker (repeatable; a "
+                        "plan's [[fault]] tables do the same). WHEN: simulated seconds "
+                        "('12.5s') or TRIAL:LAM, the path position in a trial ('1:0.5'). "
+                        "Kinds: tpdo_loss, tpdo_late, node_death, heartbeat_loss, drive_fault, "
+                        "sync_loss, "
+                        "corrupt_frame, nmt_change, beam_break, noise_burst, outliers, frozen, "
+                        "clock_jump, malformed, foreign, flood, collision, divergence; their "
+                        "keys in sim_target/faults.py. E.g. 'drive_fault@1:0.5,node=3,"
+                        "code=0x8611' or 'beam_break@1:0.3,duration_s=0.5'")
+    p.add_argument("--recover", type=int, default=0, metavar="N",
+                   help="after a stop by the supervisor (a fault, a lost node, a following "
+                        "error): recommission and re-enable the drives, move back to the "
+                        "path's start and go on with the next trial, up to N times (default 0: "
+                        "a stop ends the session). Ctrl-C is never recovered from")
     p.add_argument("--placement", choices=("controller", "drive"), default="controller",
                    help="where the cascade (4)-(9) is closed: 'controller' (drives in CST, "
                         "Fig. 2 of the paper; default) or 'drive' (drives in CSP with velocity "

@@ -54,10 +54,11 @@ def embedded_channel(cabinet: CabinetConfig) -> CabinetConfig:
 def embedded_master(cabinet: CabinetConfig, sim: VirtualCabinet, *, lockstep: bool) -> Master:
     """The master of the embedded cabinet ``sim`` (started with ``threaded=False``): on its own
     bus instance of the cabinet's channel, serving the cabinet whenever it waits for a frame
-    (``sim_target.served_bus``): one thread, deterministic."""
+    (``sim_target.served_bus``): one thread, deterministic. Nobody else is on that channel, so
+    a wait for a frame the cabinet did not send ends at once (virtual time)."""
     from sim_target.served_bus import ServedBus
 
-    bus = ServedBus(open_bus(cabinet.bus), sim.serve_pending)
+    bus = ServedBus(open_bus(cabinet.bus), sim.serve_pending, sole_peer=True)
     return Master(cabinet, bus, lockstep=lockstep, owns_bus=True)
 
 

@@ -22,6 +22,12 @@ paper's Experiments 1 and 2)::
     learning = true             # update the table (Algorithm 1, lines 2-6)
     output = true               # apply the table (u of (9)); false: u = 0
 
+    [[fault]]                   # optional, embedded cabinet only: faults to inject
+    kind = "beam_break"         # the kinds and their keys: sim_target/faults.py
+    trial = 1                   # when: trial and lam (path position), or at_s (simulated s)
+    lam = 0.4
+    duration_s = 0.5
+
 Every key is checked on load; a ConfigError names the file, the key and what is allowed.
 """
 
@@ -79,6 +85,7 @@ class Experiment:
     calibration: Calibration = field(default_factory=Calibration)
     ilc_table: str = "none"
     source: Path | None = None
+    faults: tuple[Any, ...] = ()  #: sim_target.faults.FaultSpec, in file order
 
     @property
     def speeds(self) -> tuple[float, ...]:
@@ -106,13 +113,17 @@ def load_experiment(name_or_file: str | Path) -> Experiment:
 
 def parse_experiment(raw: Mapping[str, Any], *, source: Path | None = None) -> Experiment:
     where = str(source) if source else "plan"
-    only_keys(raw, {"name", "path", "ilc_table", "ilc", "calibration", "trial"}, where)
+    only_keys(raw, {"name", "path", "ilc_table", "ilc", "calibration", "trial", "fault"},
+              where)
     name = raw.get("name", source.stem if source else "plan")
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: name must be a non-empty string, got {name!r}")
     path = raw.get("path", "default")
     if not isinstance(path, str) or not path:
         raise ConfigError(f"{where}: path must be a path name or file, got {path!r}")
+    if path != "default" and not path.endswith(".toml"):
+        raise ConfigError(f"{where}: path = {path!r}; allowed: 'default' (the shipped path) or "
+                          "a path file ending in .toml (relative to the plan file)")
     if source is not None and (path.endswith(".toml") and not Path(path).is_absolute()):
         path = str(source.parent / path)
     table = raw.get("ilc_table", "none")
@@ -122,12 +133,58 @@ def parse_experiment(raw: Mapping[str, Any], *, source: Path | None = None) -> E
     if not isinstance(ilc, Mapping):
         raise ConfigError(f"{where}: [ilc] must be a table")
     only_keys(ilc, set(ILC_KEYS), f"{where}: [ilc]")
+    _check_ilc(ilc, f"{where}: [ilc]")
     trials_raw = raw.get("trial")
     if not isinstance(trials_raw, list) or not trials_raw:
         raise ConfigError(f"{where}: needs at least one [[trial]]")
     trials = tuple(_trial(t, f"{where}: trial {k}") for k, t in enumerate(trials_raw))
     return Experiment(name, path, trials, dict(ilc), _calibration(raw.get("calibration", {}),
-                      where), table, source)
+                      where), table, source, _faults(raw.get("fault", []), where))
+
+
+def _faults(raw: Any, where: str) -> tuple[Any, ...]:
+    if not isinstance(raw, list) or not all(isinstance(f, Mapping) for f in raw):
+        raise ConfigError(f"{where}: fault must be an array of tables ([[fault]])")
+    if not raw:
+        return ()
+    from sim_target.faults import parse_fault
+
+    return tuple(parse_fault(f, f"{where}: fault {k}") for k, f in enumerate(raw))
+
+
+def _check_ilc(raw: Mapping[str, Any], where: str) -> None:
+    """The [ilc] overrides: their kinds here, their ranges by ``IlcConfig`` itself (so that the
+    session's configuration cannot fail on them later without naming this file)."""
+    from hil.ilc import IlcConfig
+
+    for key, value in raw.items():
+        if key in _ILC_INTEGERS:
+            ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+        elif key in _ILC_PER_JOINT:
+            ok = _is_real(value) or (isinstance(value, list) and bool(value)
+                                     and all(_is_real(v) for v in value))
+            kind = "a number or a list of numbers (one per joint)"
+        else:
+            ok, kind = _is_real(value), "a number"
+        if not ok:
+            raise ConfigError(f"{where}: {key} must be {kind}, got {value!r}")
+    lengths = {len(v) for v in raw.values() if isinstance(v, list)}
+    if len(lengths) > 1:
+        raise ConfigError(f"{where}: the per-joint lists have different lengths "
+                          f"{sorted(lengths)}: give one value per joint")
+    try:
+        IlcConfig(n_joints=lengths.pop() if lengths else 1, **raw)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+_ILC_INTEGERS = ("n_intervals", "n_q")
+_ILC_PER_JOINT = ("kp", "kd", "u_max", "du_max")
+
+
+def _is_real(v: Any) -> bool:
+    """An int or float from TOML (inf and nan included: the ranges are checked apart)."""
+    return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 def _trial(raw: Any, where: str) -> Trial:

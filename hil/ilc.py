@@ -66,6 +66,7 @@ import json
 import math
 import os
 import tempfile
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -530,6 +531,22 @@ def table_bytes(ilc: PathIlc, metadata: Mapping[str, Any]) -> bytes:
     return buffer.getvalue()
 
 
+#: The arrays of a table file, and nothing else.
+TABLE_ARRAYS = ("alpha", "metadata", "u")
+
+
+def _table_array(data: Any, name: str, where: str) -> np.ndarray:
+    """One member of the archive; an object array is refused unread (``allow_pickle=False``)."""
+    try:
+        return np.asarray(data[name])
+    except ValueError as exc:
+        if "allow_pickle" in str(exc):
+            raise ConfigError(f"{where}: unreadable: {name} is a pickled object array, "
+                              "refused (tables are never unpickled); a table holds numeric "
+                              "arrays and one JSON text") from None
+        raise
+
+
 def load_table(path: str | os.PathLike[str], expected: Mapping[str, Any], *,
                content: bytes | None = None) -> IlcTables:
     """Read a table written by :func:`save_table`, refusing an incompatible one.
@@ -541,24 +558,57 @@ def load_table(path: str | os.PathLike[str], expected: Mapping[str, Any], *,
         content: the .npz bytes, e.g. an attachment of a session log.
 
     Raises:
-        ConfigError: unreadable file, or a mismatch (the message names the key and both values).
+        ConfigError: unreadable file, not an .npz of exactly ``alpha``, ``u`` and ``metadata``,
+            a pickled (object) array — never unpickled —, non-finite table values, or a
+            mismatch (the message names the key and both values).
     """
+    where = f"ilc table {path}"
     source: Any = path if content is None else io.BytesIO(content)
     try:
-        with np.load(source, allow_pickle=False) as data:
-            alpha = np.array(data["alpha"], dtype=float)
-            u = np.array(data["u"], dtype=float)
-            meta = json.loads(str(data["metadata"]))
-    except (OSError, KeyError, ValueError) as exc:
-        raise ConfigError(f"ilc table {path}: unreadable: {exc}") from exc
+        loaded = np.load(source, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise ConfigError(f"{where}: not an .npz archive (a single array); a table holds "
+                              f"the arrays {', '.join(TABLE_ARRAYS)}")
+        with loaded as data:
+            unknown = sorted(set(data.files) - set(TABLE_ARRAYS))
+            missing = sorted(set(TABLE_ARRAYS) - set(data.files))
+            if unknown or missing:
+                what = (f"unknown array {unknown[0]!r}" if unknown
+                        else f"missing array {missing[0]!r}")
+                raise ConfigError(f"{where}: {what}; a table holds exactly the arrays "
+                                  f"{', '.join(TABLE_ARRAYS)}")
+            arrays = {name: _table_array(data, name, where) for name in TABLE_ARRAYS}
+    except ConfigError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ConfigError(f"{where}: unreadable: {exc}") from exc
+    alpha, u, text = arrays["alpha"], arrays["u"], arrays["metadata"]
+    if text.dtype.kind != "U" or text.ndim != 0:
+        raise ConfigError(f"{where}: metadata must be one JSON text, got a {text.dtype} array "
+                          f"of shape {text.shape}")
+    try:
+        meta = json.loads(str(text))
+    except ValueError as exc:
+        raise ConfigError(f"{where}: metadata is not JSON: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ConfigError(f"{where}: metadata must be a JSON object, got {type(meta).__name__}")
+    if meta.get("format") != TABLE_FORMAT:
+        raise ConfigError(f"{where}: format = {meta.get('format')!r}; allowed: {TABLE_FORMAT}")
     for key, want in expected.items():
         have = meta.get(key)
         if have != want:
             name = COMPATIBILITY_KEYS.get(key, key)
-            raise ConfigError(f"ilc table {path}: incompatible {name} ({key}): table has "
+            raise ConfigError(f"{where}: incompatible {name} ({key}): table has "
                               f"{have!r}, expected {want!r}")
     shape = (meta.get("n_intervals"), meta.get("n_joints"))
     if alpha.shape != shape or u.shape != shape:
-        raise ConfigError(f"ilc table {path}: arrays {alpha.shape}/{u.shape} do not match the "
+        raise ConfigError(f"{where}: arrays {alpha.shape}/{u.shape} do not match the "
                           f"metadata {shape}")
+    for name, values in (("alpha", alpha), ("u", u)):
+        if values.dtype.kind not in "iuf":
+            raise ConfigError(f"{where}: {name} has dtype {values.dtype}; allowed: real numbers")
+        if not np.isfinite(values).all():
+            raise ConfigError(f"{where}: {name} holds non-finite values (nan or inf); a "
+                              "table's entries are finite angles (rad)")
+    alpha, u = np.array(alpha, dtype=float), np.array(u, dtype=float)
     return IlcTables(alpha=alpha, u=u, metadata=meta)

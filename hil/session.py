@@ -57,7 +57,13 @@ from drivers.canopen.objects import (
 from drivers.errors import ConfigError, HilError
 from drivers.tracker.codec import Status
 from drivers.tracker.receiver import UdpTrackerSource
-from drivers.tracker.resampler import Estimate, Measurement, Resampler, ResamplerConfig
+from drivers.tracker.resampler import (
+    Estimate,
+    EstimateStatus,
+    Measurement,
+    Resampler,
+    ResamplerConfig,
+)
 from hil.calibration import CalibrationResult, calibrate
 from hil.control import ComputedTorque
 from hil.demo import embedded_channel, embedded_master
@@ -98,6 +104,11 @@ class SessionOptions:
         placement: where the cascade is closed, ``controller`` (CST) or ``drive`` (CSP).
         log: write the session log (MCAP, ``hil/log``) to this file.
         live: also serve the log's topics on Foxglove's WebSocket protocol at (host, port).
+        faults: faults to inject (``sim_target.faults.FaultSpec``; embedded cabinet only),
+            in addition to the plan's.
+        recover: after a stop by the supervisor, recommission and re-enable the drives, move
+            back to the path's start and go on with the next trial (at most this many times;
+            0: a stop ends the session). A Ctrl-C stop is never recovered from.
     """
 
     experiment: Experiment
@@ -112,7 +123,34 @@ class SessionOptions:
     placement: str = "controller"
     log: FilePath | None = None
     live: tuple[str, int] | None = None
+    faults: tuple[Any, ...] = ()
+    recover: int = 0
 
+
+@dataclass(frozen=True)
+class Recovery:
+    """A stop the session recovered from: its cause, when the supervisor stopped the robot,
+    when it was at rest (None: not confirmed), and when the next trial started (s)."""
+
+    cause: str
+    stopped_s: float
+    halted_s: float | None
+    resumed_s: float
+
+
+#: A joint slower than this (rad/s) is at rest (the end of a quick stop).
+REST_RAD_S = 2e-3
+#: Why a tracker estimate is invalid, in words (the resampler's EstimateStatus).
+_WHY = {EstimateStatus.NO_TRACK: "no track: a beam break, a gap or a re-lock",
+        EstimateStatus.WARMING_UP: "the filter is warming up",
+        EstimateStatus.TOO_OLD: "no fresh measurement: the stream stopped or froze",
+        EstimateStatus.DEGRADED: "the stream scatters beyond its sigma",
+        EstimateStatus.FROZEN: "the stream repeats one position",
+        EstimateStatus.CLOCK: "the timestamps are off the clock"}
+#: Cycles between two looks at the tracker chain's drop counters.
+DROPS_EVERY = 100
+#: Peak joint speed of the move back to the path's start after a recovery (rad/s).
+MOVE_RAD_S = 0.25
 
 #: Where the cascade is closed (see the module docstring).
 PLACEMENTS = ("controller", "drive")
@@ -131,6 +169,13 @@ class SessionResult:
     wall_s: float = 0.0
     overruns: int = 0
     log: LogSummary | None = None
+    #: faults injected into the embedded cabinet (``sim_target.faults.Injection``)
+    injected: list[Any] = field(default_factory=list)
+    #: the tracker chain's counters: receiver (``rx_*``) and resampler (``kf_*``)
+    tracker: dict[str, int] = field(default_factory=dict)
+    recoveries: list[Recovery] = field(default_factory=list)
+    stopped_s: float | None = None  #: when the supervisor stopped the robot (s)
+    halted_s: float | None = None  #: when every drive had come to rest after that (s)
 
 
 def placed_cabinet(cabinet: CabinetConfig, placement: str) -> CabinetConfig:
@@ -154,6 +199,14 @@ def resolve_path(name: str) -> Path:
     return load_path(None if name == "default" else name)
 
 
+def _plan_path(exp: Experiment) -> Path:
+    """The plan's path, an error naming the plan and its key."""
+    try:
+        return resolve_path(exp.path)
+    except ConfigError as exc:
+        raise ConfigError(f"{exp.source or exp.name}: path = {exp.path!r}: {exc}") from None
+
+
 def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *,
                 say: Callable[[str], None] = print) -> SessionResult:
     """Run a session; returns its figures. Configuration errors are raised before any motion."""
@@ -165,7 +218,7 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
                           "move to the point: only the start point (lam = 0) is supported")
     robot = load_robot()
     model = NominalModel(robot)
-    path = resolve_path(exp.path)
+    path = _plan_path(exp)
     plan = load_plan(path, model, max(t.speed for t in trials))
     ilc = PathIlc(_ilc_config(exp, path, robot.n_joints))
     if options.table_in is not None:
@@ -174,6 +227,12 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
             attachment, content = last_table(options.table_in)
             name = FilePath(f"{options.table_in}:{attachment}")
         tables = load_table(name, _table_keys(ilc.config, path), content=content)
+        over = np.abs(tables.u) > ilc.config.u_max_array()
+        if over.any():
+            j = int(np.flatnonzero(over.any(axis=0))[0])
+            raise ConfigError(f"{name}: the table's u reaches {np.abs(tables.u[:, j]).max():.3g} "
+                              f"rad on joint {j + 1}, beyond u_max = "
+                              f"{ilc.config.u_max_array()[j]:.3g} rad of the plan's [ilc]")
         ilc.set_tables(tables.alpha, tables.u)
         learned_at = tables.metadata.get("speed")
         say(f"ILC table from {name} (learned at λ̇ = {learned_at} trials/s)")
@@ -184,6 +243,12 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
                                               for a in cabinet.axes))
     cabinet = placed_cabinet(cabinet, options.placement)
     check_budget(cabinet.budget())  # the placement's PDOs, before anything is sent
+    if options.embedded:
+        _check_plant(cabinet, robot.n_joints)
+    faults = exp.faults + options.faults
+    if faults and not options.embedded:
+        raise ConfigError("fault injection needs the embedded virtual cabinet (a real cabinet "
+                          "gets its faults from the world): drop the faults or --external")
     log = None
     if options.live is not None and options.log is None:
         raise ConfigError("the live view is served by the session logger: it needs a log "
@@ -195,7 +260,7 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
         _describe(log, exp, cabinet, robot, path, options)
     run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say, log)
     try:
-        result = _execute(run, cabinet, plan, options)
+        result = _execute(run, cabinet, plan, options, faults)
     finally:
         if log is not None:
             summary = log.close()
@@ -205,19 +270,29 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
     return result
 
 
-def _execute(run: _Run, cabinet: CabinetConfig, plan: Plan,
-             options: SessionOptions) -> SessionResult:
-    with UdpTrackerSource(options.tracker_listen, max_per_read=200) as receiver:
+def _execute(run: _Run, cabinet: CabinetConfig, plan: Plan, options: SessionOptions,
+             faults: tuple[Any, ...]) -> SessionResult:
+    tracker_config = _virtual_tracker_config(options.seed)
+    # the embedded tracker's datagrams carry its sender id: anything else is refused
+    sender_id = tracker_config.sender_id if options.embedded else None
+    # at most 50 datagrams a cycle (a decode costs ~10 µs): a flood is taken over many cycles
+    # and the kernel drops what does not fit its buffer (counted as overflow)
+    with UdpTrackerSource(options.tracker_listen, max_per_read=50,
+                          sender_id=sender_id) as receiver:
         if options.embedded:
             from sim_target.cabinet import VirtualCabinet
+            from sim_target.faults import FaultInjector
             from sim_target.tracker import UdpSender, VirtualTracker
 
             cabinet = embedded_channel(cabinet)
-            tracker_config = _virtual_tracker_config(options.seed)
-            with UdpSender(receiver.address) as sender:
+            with UdpSender(receiver.address, source=("127.0.0.1", 0)) as sender:
+                receiver.source = sender.local_address  # only the virtual tracker's socket
                 sim = VirtualCabinet(cabinet, clock="sync", start_positions=list(plan.q_of(0.0)),
                                      tracker=VirtualTracker(tracker_config),
-                                     tracker_send=sender.send_all).start(threaded=False)
+                                     tracker_send=sender.send_all)
+                if faults:
+                    run.inject(FaultInjector(faults, sim, seed=options.seed))
+                sim.start(threaded=False)
                 try:
                     latency = tracker_config.latency_s - tracker_config.jitter_s
                     master = embedded_master(cabinet, sim, lockstep=not options.realtime)
@@ -257,8 +332,24 @@ def _describe(log: SessionLog, exp: Experiment, cabinet: CabinetConfig, robot: A
 def _ilc_config(exp: Experiment, path: Path, n_joints: int) -> IlcConfig:
     try:
         return IlcConfig(n_joints=n_joints, closed=path.closed, **exp.ilc)
-    except TypeError as exc:  # a value of the wrong kind
+    except (TypeError, ConfigError) as exc:  # a value of the wrong kind or size
         raise ConfigError(f"{exp.source or exp.name}: [ilc]: {exc}") from None
+
+
+_NO_TRUTH = ("a session on the embedded cabinet needs a MuJoCo plant profile ('paper' or "
+             "'rigid'): its true TCP pose is what the figures measure")
+
+
+def _check_plant(cabinet: CabinetConfig, n_joints: int) -> None:
+    """The embedded cabinet's plant profile, read and checked before anything starts."""
+    from sim_target.cabinet import PLANTS
+    from sim_target.profile import load_profile
+
+    kinds = sorted({a.plant for a in cabinet.axes})
+    if len(kinds) > 1:
+        raise ConfigError(f"all axes of a cabinet share one plant, got {kinds}")
+    if kinds[0] in PLANTS or load_profile(kinds[0], n_joints).is_ideal:
+        raise ConfigError(f"plant {kinds[0]!r}: {_NO_TRUTH}")
 
 
 def _table_keys(cfg: IlcConfig, path: Path) -> dict[str, Any]:
@@ -275,8 +366,7 @@ def _virtual_tracker_config(seed: int) -> Any:
 def _truth_of(sim: VirtualCabinet) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
     plant: MujocoPlant = sim.plant  # type: ignore[assignment]
     if not hasattr(plant, "tcp_truth"):
-        raise ConfigError("a session on the embedded cabinet needs a MuJoCo plant profile "
-                          "('paper' or 'rigid'): its true TCP pose is what the figures measure")
+        raise ConfigError(_NO_TRUTH)
 
     def truth() -> tuple[np.ndarray, np.ndarray]:
         pose = plant.tcp_truth()
@@ -325,17 +415,42 @@ class _Run:
         self.log = log
         self._states: dict[int, object] = {}  # node id → last logged CiA 402 state
         self.recorder = CycleRecorder(log, ilc.config.n_intervals) if log is not None else None
+        self.injector: Any = None
+        self._unsent = False  # a cycle collected and its commands not yet sent
+        self._at = (0, 0)  # (cycle, time in ns) of the cycle last collected
+        self._attempts = 0  # recoveries tried
+        self._current = 0  # the trial under way
+        self._partial = _Recorder()  # its truth so far
         if log is not None:
             self.supervisor.listeners.append(
                 lambda ev: log.event(round(ev.time_s * 1e9), ev.kind, ev.text))
 
+    def inject(self, injector: Any) -> None:
+        """Faults for the embedded cabinet (``sim_target.faults.FaultInjector``): path-position
+        triggers are fed every cycle; each injection is shown and logged on ``/sim/faults``."""
+        self.injector = injector
+        injector.listeners.append(self.result.injected.append)
+        injector.listeners.append(lambda i: self.say(
+            f"  [{i.time_s:8.3f} s] {'ended' if i.ended else 'inject'}: {i.text}"))
+        if self.log is not None:
+            log = self.log
+            injector.listeners.append(lambda i: log.event(
+                round(i.time_s * 1e9), "ended" if i.ended else i.kind, i.text, "/sim/faults"))
+
     # -- one cycle ------------------------------------------------------------------------------
     def _measure(self) -> tuple[np.ndarray, np.ndarray, Estimate]:
         report = self.master.collect()
+        self._collected()
         now = self.master.clock.now_ns()
         if self.log is not None:
             self._log_drive_states(now)
         self.supervisor.check_report(report, now * 1e-9)
+        self._read_tracker(now)
+        q, qd = np.asarray(self.master.positions()), np.asarray(self.master.velocities())
+        return q, qd, self.resampler.estimate(now)
+
+    def _read_tracker(self, now: int) -> None:
+        """What the tracker sent since the last cycle, into the resampler (and the log)."""
         for received in self.receiver.read_datagrams(0.0):
             datagram = received.datagram
             for s in datagram.samples:
@@ -345,8 +460,6 @@ class _Run:
                 if self.log is not None:
                     self.log.tracker_sample(s.t_ns, now, datagram.sender_id, datagram.sequence,
                                             s.position, s.sigma, int(s.status))
-        q, qd = np.asarray(self.master.positions()), np.asarray(self.master.velocities())
-        return q, qd, self.resampler.estimate(now)
 
     def _log_drive_states(self, now: int) -> None:
         """``/drives/status``: every change of a drive's CiA 402 state."""
@@ -373,11 +486,14 @@ class _Run:
             command = self.controller.torque(q, qd, q_ref, qd_r, qdd_r, u)
             self.master.set_targets(list(command))
         self.master.send()
+        self._unsent = False
         return command
 
     def _hold_where_enabled(self) -> None:
         """While the drives enable: hold each axis where it is against gravity (logged as
         trial −2)."""
+        self._collected()
+        self._read_tracker(self._at[1])
         if self.log is not None:
             self._log_drive_states(self.master.clock.now_ns())
         q = np.asarray(self.master.positions())
@@ -409,6 +525,32 @@ class _Run:
                          est.position if est.valid else None, (False, False), pose)
         return est.position if est.valid else None
 
+    def _drops(self) -> dict[str, int]:
+        """What the receiver and the resampler dropped so far, by reason."""
+        rx = self.receiver.counters.as_dict()
+        drops = {k: v for k, v in rx.items() if k not in ("datagrams", "samples", "resync")}
+        drops["gated"] = self.resampler.counters.gated
+        return drops
+
+    def _collected(self) -> None:
+        """A cycle's TPDOs are in: the cycle (and its time) that its log record carries; its
+        commands are not sent yet."""
+        clock = self.master.clock
+        self._at = (clock.cycle, clock.now_ns())
+        self._unsent = True
+
+    def _record_stop(self) -> None:
+        """A cycle of the quick stop (trial −3): the drives brake on their own, no command.
+        The tracker is read on, so that its stream does not pile up in the socket."""
+        self._read_tracker(self._at[1])
+        if self.recorder is None:
+            return
+        q, qd = np.asarray(self.master.positions()), np.asarray(self.master.velocities())
+        zero, nan = np.zeros_like(q), np.full_like(q, math.nan)
+        pose = self.truth() if self.truth is not None else None
+        self._record(-3, 0.0, 0.0, q, q, qd, nan, zero, zero, np.full(3, math.nan), None,
+                     (False, False), pose)
+
     def _record(self, trial: int, lam: float, lam_d: float, q_ref: np.ndarray, q: np.ndarray,
                 qd: np.ndarray, command: np.ndarray, u: np.ndarray, e_q: np.ndarray,
                 x_r: np.ndarray, x: np.ndarray | None, ilc: tuple[bool, bool],
@@ -419,7 +561,7 @@ class _Run:
         exchange = master.exchange
         assert self.recorder is not None and exchange is not None
         self.recorder.cycle(
-            master.clock.cycle, master.clock.now_ns(), trial, lam, lam_d, q_ref, q, qd,
+            *self._at, trial, lam, lam_d, q_ref, q, qd,
             command, u, e_q, x_r, x, (x is not None, *ilc),
             (master.clock.overruns, exchange.missing_total), pose)
 
@@ -440,17 +582,89 @@ class _Run:
                          f"{self.path.name!r} ({self.plan.intervals} intervals), drives enabled "
                          f"in {mode} (cascade closed in the {self.options.placement})")
                 self._calibrate()
-                self._trials(stop, started)
+                first = 0
+                while True:
+                    try:
+                        self._trials(stop, started, first)
+                        break
+                    except SafetyStop as exc:
+                        # the trial under way ends here: its figures so far, incomplete
+                        result.trials.append(self._finish(self._current, self._partial,
+                                                          complete=False))
+                        first = self._current + 1
+                        self._recover_or_raise(exc, stop, first)
         except SafetyStop as exc:
             result.stopped = str(exc)
-            self._quick_stop()
+            result.stopped_s = master.clock.now_ns() * 1e-9
+            if self._quick_stop():
+                result.halted_s = master.clock.now_ns() * 1e-9
         finally:
             result.events = self.supervisor.events
+            result.tracker = {**{f"rx_{k}": v for k, v in receiver.counters.as_dict().items()},
+                              **{f"kf_{k}": v for k, v in vars(resampler.counters).items()}}
             result.cycles = master.clock.cycle
             result.overruns = master.clock.overruns
             master.shutdown()
             result.wall_s = time.perf_counter() - started
         return result
+
+    def _recover_or_raise(self, exc: SafetyStop, stop: _Stop, first: int) -> None:
+        """Recover from ``exc`` (again if a recovery is itself stopped) while attempts are
+        left and a trial is left to go on with; else raise the last cause."""
+        cause = exc
+        while True:
+            if stop.count or self._attempts >= self.options.recover or first >= len(self.trials):
+                raise cause
+            self._attempts += 1
+            try:
+                self._recover(str(cause))
+                return
+            except SafetyStop as again:
+                self.say(f"  recovery stopped: {again}")
+                cause = again
+
+    def _recover(self, cause: str) -> None:
+        """After a stop: quick stop to rest, recommission every node (reset, identify,
+        commission, start), enable with the faults reset, and move back to the path's start."""
+        master, now = self.master, self.master.clock.now_ns
+        stopped_s = now() * 1e-9
+        halted_s = now() * 1e-9 if self._quick_stop() else None
+        master.collect()  # the quick stop's last cycle, so that the log misses none
+        self._collected()
+        self._record_stop()
+        self.say(f"  recovering from: {cause}")
+        try:
+            master.configure()
+            master.activate()
+            master.enable_all(reset_faults=True, each_cycle=self._hold_where_enabled)
+        except HilError as exc:
+            raise SafetyStop(f"recovery from ({cause}) failed: {exc}") from exc
+        self._move_to(self.plan.q_of(0.0) + self.offsets)
+        self.result.recoveries.append(Recovery(cause, stopped_s, halted_s, now() * 1e-9))
+        self.say(f"  recovered; the next trial starts at {now() * 1e-9:.3f} s")
+
+    def _move_to(self, q_goal: np.ndarray) -> None:
+        """Hold where the drives were enabled for 0.5 s (what knocked the arm settles), then a
+        joint move at rest to rest (quintic in time, peak speed at most ``MOVE_RAD_S``), then
+        0.5 s of hold; logged as trial −4."""
+        q0 = np.asarray(self.master.positions())
+        delta = q_goal - q0
+        duration = max(1.0, 1.875 * float(np.abs(delta).max()) / MOVE_RAD_S)
+        n, settle = round(duration / self.dt), round(0.5 / self.dt)
+        for k in range(-settle, n + settle):
+            s = min(1.0, max(0.0, (k + 1) / n))
+            shape = s**3 * (10 - 15 * s + 6 * s * s)
+            rate = 30 * s * s * (1 - s) ** 2 / duration
+            accel = 60 * s * (1 - 3 * s + 2 * s * s) / duration**2
+            q_ref, qd_r, qdd_r = q0 + shape * delta, rate * delta, accel * delta
+            q, qd, est = self._measure()
+            command = self._command(q, qd, q_ref, qd_r, qdd_r, None)
+            if self.recorder is not None:
+                pose = self.truth() if self.truth is not None else None
+                zero = np.zeros_like(q)
+                self._record(-4, 0.0, 0.0, q_ref, q, qd, command, zero, q_ref - q,
+                             np.asarray(self.model.fk(q_ref)[0]),
+                             est.position if est.valid else None, (False, False), pose)
 
     def _calibrate(self) -> None:
         cal = self.exp.calibration
@@ -466,14 +680,18 @@ class _Run:
         self.say(f"calibration at λ = {cal.lam:g}: TCP error {before:.3f} mm → {after:.3f} mm;"
                  f" main-axis offsets {offsets} (1e-3°)")
 
-    def _trials(self, stop: _Stop, started: float) -> None:
+    def _trials(self, stop: _Stop, started: float, first: int = 0) -> None:
+        """The trials from ``first`` on (after a recovery: from rest at the path's start)."""
         trials, ilc, plan, path, model, dt = (self.trials, self.ilc, self.plan, self.path,
                                               self.model, self.dt)
-        timing = make_timing([t.speed for t in trials])
+        timing = make_timing([t.speed for t in trials[first:]])
         results = self.result.trials
-        ilc.learning = trials[0].learning
+        ilc.learning = trials[first].learning
+        if first:
+            ilc.begin_trial()
         lead = ilc.config.t_d
-        trial, rec = 0, _Recorder()
+        trial, rec = first, _Recorder()
+        self._current, self._partial = trial, rec
         stopping = False
         while True:
             if stop.count and not stopping:
@@ -486,22 +704,28 @@ class _Run:
                 raise SafetyStop("interrupted twice: quick stop")
             q, qd, estimate = self._measure()
             sample = timing.step()
-            if sample.done or sample.trial != trial:
+            if sample.done or first + sample.trial != trial:
                 results.append(self._finish(trial, rec, complete=not stopping or
-                                            sample.trial != trial))
+                                            first + sample.trial != trial))
                 self.say(progress_line(results[-1], time.perf_counter() - started))
                 if self.options.table_out is not None and trials[trial].learning:
                     save_table(self.options.table_out, ilc, self._table_meta(trials[trial]))
                 if sample.done:
                     return
-                trial, rec = sample.trial, _Recorder()
+                trial, rec = first + sample.trial, _Recorder()
+                self._current, self._partial = trial, rec
                 ilc.learning = trials[trial].learning
+            if self.injector is not None:
+                self.injector.progress(trial, sample.lam)
             q_r, qd_r, qdd_r = plan.reference(sample.lam, sample.lam_d, sample.lam_dd)
             q_ref = q_r + self.offsets
             pose = self.truth() if self.truth is not None else None
             if pose is not None:  # the pose of this cycle against this cycle's reference
                 rec.add(sample.lam, *pose)
-            self.supervisor.check_tracker(estimate.valid, sample.time_ns * 1e-9)
+            now_s = self._at[1] * 1e-9  # the session's clock, as every other event
+            self.supervisor.check_tracker(estimate.valid, now_s, _WHY.get(estimate.status, ""))
+            if self._at[0] % DROPS_EVERY == 0:
+                self.supervisor.check_drops(self._drops(), now_s)
             e_q = q_ref - q  # wrist axes: encoders (17)
             x_r = np.asarray(path.position(sample.lam))
             if estimate.valid:  # main axes: the tracker's error mapped by J_v (12)
@@ -542,19 +766,41 @@ class _Run:
         return {"path_hash": self.path.digest, "speed": trial.speed,
                 "experiment": self.exp.name, "joints": list(self.names)}
 
-    def _quick_stop(self) -> None:
-        """Quick stop of all axes, then a bounded wait for the drives to stop."""
+    def _quick_stop(self) -> bool:
+        """Quick stop of all axes, then a bounded wait (2 s) for the robot to come to rest:
+        True when every drive has taken the quick stop and every joint is slower than
+        ``REST_RAD_S``. Every cycle of it is logged as trial −3 (from the one in which the stop
+        was found)."""
         master = self.master
         try:
             for proxy in master.proxies:
                 proxy.quick_stop()
-            for _ in range(round(1.0 / self.dt)):
-                master.collect()
+            if self._unsent:  # the stop was found in this cycle: finish it
+                self._record_stop()
                 master.send()
-                if all(p.status != ProxyStatus.IN_PROGRESS for p in master.proxies):
+            for _ in range(round(2.0 / self.dt)):
+                master.collect()
+                self._collected()
+                self._record_stop()
+                master.send()
+                taken = all(p.status != ProxyStatus.IN_PROGRESS for p in master.proxies)
+                # an axis that sends no TPDO (a dead node) cannot be waited for: it is not
+                # confirmed (below)
+                fresh = master.exchange.fresh if master.exchange is not None else []
+                speeds = [abs(v) for v, ok in zip(master.velocities(), fresh, strict=True) if ok]
+                if taken and max(speeds, default=0.0) < REST_RAD_S:
                     break
+            else:
+                self.say("  quick stop: the robot was still moving after 2 s")
+                return False
         except HilError as exc:
             self.say(f"  quick stop: {exc}")
+            return False
+        silent = [a.name for a, p in zip(master.axes, master.proxies, strict=True)
+                  if p.status != ProxyStatus.DONE]
+        if silent:
+            self.say(f"  quick stop: not confirmed by {', '.join(silent)}")
+        return not silent
 
 
 class _Recorder:

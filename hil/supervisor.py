@@ -2,13 +2,19 @@
 
 | finding                                   | reaction                                        |
 |-------------------------------------------|-------------------------------------------------|
-| drive fault or EMCY, heartbeat loss       | quick stop of all axes; session ends, exit 3    |
-| TPDOs missing ``missing_limit`` cycles in  | quick stop of all axes; session ends, exit 3    |
-| a row (a single lost TPDO is bridged)     |                                                 |
-| following error |q_ref − q| > limit        | quick stop of all axes; session ends, exit 3    |
-| joint outside its limits (+ margin)       | quick stop of all axes; session ends, exit 3    |
+| drive fault, EMCY (not 0x0000), heartbeat | quick stop of all axes; session ends, exit 1    |
+| loss                                      |                                                 |
+| a drive leaves NMT OPERATIONAL or reboots | quick stop of all axes; session ends, exit 1    |
+| TPDOs missing ``missing_limit`` cycles in  | quick stop of all axes; session ends, exit 1    |
+| a row                                     |                                                 |
+| a lost or malformed TPDO (fewer in a row) | bridged: the last values are used; counted and  |
+|                                           | noted (once per run of losses)                  |
+| following error |q_ref − q| > limit        | quick stop of all axes; session ends, exit 1    |
+| joint outside its limits (+ margin)       | quick stop of all axes; session ends, exit 1    |
 | tracker estimate invalid                  | learning pauses for those intervals (no update),|
 |                                           | the table stays applied; an event on change      |
+| tracker datagrams or samples dropped      | counted; an event (at most every 0.1 s) with    |
+| (malformed, foreign, duplicate, outlier)  | what was dropped and why                        |
 | Ctrl-C / SIGTERM                          | λ̇ ramps down, drives disabled, session ends      |
 | second Ctrl-C                             | quick stop of all axes                          |
 
@@ -69,6 +75,7 @@ class Supervisor:
     lost_tpdo_cycles: int = 0
     _tracker_bad: int = 0
     _tracker_reported: bool = False
+    _drops: dict[str, int] = field(default_factory=dict)
 
     def note(self, time_s: float, kind: str, text: str) -> None:
         event = Event(time_s, kind, text)
@@ -82,21 +89,36 @@ class Supervisor:
         raise SafetyStop(text)
 
     def check_report(self, report: CycleReport, time_s: float) -> None:
-        """Faults, EMCY, lost nodes, missing TPDOs."""
+        """Faults, EMCY, lost nodes, NMT state changes, missing and malformed TPDOs."""
         if report.faults:
             text = "; ".join(str(f) for f in report.faults)
             self._stop(time_s, text)
         if report.lost_nodes:
             text = f"heartbeat lost: node(s) {', '.join(map(str, report.lost_nodes))}"
             self._stop(time_s, text)
-        if report.status.missing:
+        for event in report.events:
+            # an EMCY that is not "error reset" (0x0000), before its statusword says FAULT (a
+            # drive that left OPERATIONAL sends no more statuswords)
+            if event.kind == "emcy" and event.code:
+                self._stop(time_s, event.text)
+            # the network words a state change "... OLD -> NEW"
+            if event.kind == "bootup" or (event.kind == "nmt-state"
+                                          and not event.text.endswith("-> OPERATIONAL")):
+                self._stop(time_s, f"{event.text} during the session")
+            if event.kind == "malformed":
+                self.note(time_s, "bus", event.text)
+        status = report.status
+        if status.missing:
             self.lost_tpdo_cycles += 1
             self.missing_in_row += 1
+            ids = ", ".join(f"0x{c:03X}" for c in status.missing)
             if self.missing_in_row >= self.limits.missing_limit:
-                ids = ", ".join(f"0x{c:03X}" for c in report.status.missing)
                 text = (f"TPDOs {ids} missing {self.missing_in_row} cycles in a row "
                         f"(limit {self.limits.missing_limit})")
                 self._stop(time_s, text)
+            if self.missing_in_row == 1:
+                self.note(time_s, "bus", f"TPDOs {ids} missing: bridged with the last values "
+                          f"(a stop after {self.limits.missing_limit} cycles in a row)")
         else:
             self.missing_in_row = 0
 
@@ -116,8 +138,23 @@ class Supervisor:
             self._stop(time_s, f"{names[j]} at {math.degrees(q[j]):.3f}° outside its limits "
                        f"[{math.degrees(self.lower[j]):.3f}, {math.degrees(self.upper[j]):.3f}]°")
 
-    def check_tracker(self, valid: bool, time_s: float) -> None:
-        """Tracker trouble: learning pauses (the ILC skips invalid intervals); an event."""
+    def check_drops(self, counts: dict[str, int], time_s: float) -> None:
+        """What the tracker chain dropped (cumulative counts by reason, e.g. ``crc``,
+        ``foreign_sender``, ``gated``): an event with what is new since the last call."""
+        new = {k: v - self._drops.get(k, 0) for k, v in counts.items()
+               if v > self._drops.get(k, 0)}
+        self._drops = dict(counts)
+        # one gated sample between two looks is the gate's false-alarm rate (1e-4 of a 1 kHz
+        # stream: one in 10 s), not trouble
+        if new == {"gated": 1}:
+            return
+        if new:
+            what = ", ".join(f"{k} {v}" for k, v in new.items())
+            self.note(time_s, "tracker", f"dropped (counted): {what}")
+
+    def check_tracker(self, valid: bool, time_s: float, why: str = "") -> None:
+        """Tracker trouble: learning pauses (the ILC skips invalid intervals); an event,
+        with ``why`` the estimate is invalid (the resampler's status)."""
         if valid:
             if self._tracker_reported:
                 self.note(time_s, "tracker", f"estimate valid again after "
@@ -128,5 +165,5 @@ class Supervisor:
         if not self._tracker_reported and self._tracker_bad * self.dt >= \
                 self.limits.tracker_event_s:
             self._tracker_reported = True
-            self.note(time_s, "tracker", "estimate invalid (beam break, gap or stream "
-                      "stopped); learning paused, the table stays applied")
+            self.note(time_s, "tracker", f"estimate invalid ({why or 'no estimate'}); "
+                      "learning paused, the table stays applied")

@@ -20,6 +20,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import can
 
@@ -29,8 +30,11 @@ from drivers.canopen.bus import open_bus
 from drivers.canopen.eds import load_dictionary
 from drivers.errors import ConfigError, PlantDivergedError
 from sim_target.drive import VirtualDrive
-from sim_target.plant import AxisState, IdealPlant, Plant
+from sim_target.plant import AxisCommand, AxisState, IdealPlant, Plant
 from sim_target.tracker import VirtualTracker
+
+if TYPE_CHECKING:
+    from sim_target.faults import FaultInjector
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +92,6 @@ class VirtualCabinet:
         self.config = config
         self.clock = clock
         self._owns_bus = bus is None
-        self.bus = bus if bus is not None else open_bus(config.bus)
         self.plant = plant if plant is not None else make_plant(config, start_positions)
         if self.plant.n_axes != len(config.axes):
             raise ConfigError(f"plant has {self.plant.n_axes} axes, cabinet {len(config.axes)}")
@@ -113,6 +116,11 @@ class VirtualCabinet:
         self.plant_error: PlantDivergedError | None = None
         self._injections: queue.SimpleQueue[Callable[[VirtualCabinet], None]] = \
             queue.SimpleQueue()
+        #: fault injection between the devices and the bus (``sim_target.faults``)
+        self.tap: FaultInjector | None = None
+        self._commands: list[AxisCommand] = []
+        # last: nothing above leaves a bus open when it refuses the configuration
+        self.bus = bus if bus is not None else open_bus(config.bus)
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self, *, threaded: bool = True) -> VirtualCabinet:
@@ -169,6 +177,15 @@ class VirtualCabinet:
 
     # -- serving ----------------------------------------------------------------------------
     def _send(self, msg: can.Message) -> None:
+        if self.tap is not None:
+            passed = self.tap.outgoing(msg)
+            if passed is None:
+                return
+            msg = passed
+        self.send_raw(msg)
+
+    def send_raw(self, msg: can.Message) -> None:
+        """Put a frame on the bus as it is (the tap's late frames)."""
         try:
             self.bus.send(msg)
         except can.CanError:
@@ -221,12 +238,21 @@ class VirtualCabinet:
                 and not msg.is_remote_frame and not msg.is_error_frame:
             self._on_sync(now_ns)
             return
+        tap = self.tap
         for drive in self.drives:
-            drive.receive(msg, now_ns)
+            if tap is None or not tap.dead(drive.node_id):
+                drive.receive(msg, now_ns)
 
     def _on_sync(self, now_ns: int) -> None:
         dt = self.drives[0].cycle_time
-        commands = [d.begin_step(now_ns) for d in self.drives]
+        tap = self.tap
+        seen = tap is None or tap.on_sync(self.syncs, now_ns)
+        if seen or not self._commands:  # a missed SYNC: the drives hold their last command
+            self._commands = [d.begin_step(now_ns) for d in self.drives]
+        commands = self._commands
+        if tap is not None:  # a dead drive's power stage is off, its brake on
+            commands = [AxisCommand() if tap.dead(d.node_id) else c
+                        for d, c in zip(self.drives, commands, strict=True)]
         if self.plant_error is None:
             try:
                 self.plant.step(commands, dt)
@@ -242,11 +268,14 @@ class VirtualCabinet:
         if self.clock == "sync":
             self._virtual_ns += period_ns
         state: Callable[[int], AxisState] = self.plant.state
-        for i, drive in enumerate(self.drives):
-            drive.end_step(state(i), dt)  # the drive copies the values
+        if seen:
+            for i, drive in enumerate(self.drives):
+                drive.end_step(state(i), dt)  # the drive copies the values
         if self.tracker is not None and self.plant_error is None:
             sim_ns = self.syncs * period_ns
             self.tracker.observe(sim_ns, self.plant.tcp_truth().position)  # type: ignore[attr-defined]
             due = self.tracker.due(sim_ns)
+            if tap is not None:
+                due = tap.datagrams(due)
             if due and self._tracker_send is not None:
                 self._tracker_send(due)

@@ -104,6 +104,8 @@ class MujocoPlant:
         self._tcp = self.model.site("tcp").id
         self._torque = np.zeros(n)  # motor torque commanded (N·m, drive frame)
         self._noise = np.zeros(n)
+        #: a torque from outside on each link (N·m, joint frame; fault injection: a collision)
+        self.external_torque = np.zeros(n)
         self._noise_std = np.asarray(profile.disturbance_std or np.zeros(n))
         self._noise_a = math.exp(-cycle_time / profile.disturbance_time)
         self._rng = rng
@@ -145,7 +147,7 @@ class MujocoPlant:
             self._noise = a * self._noise + math.sqrt(1 - a * a) * self._noise_std * \
                 self._rng.standard_normal(self.n_axes)
         self._plant.set_brakes(~self._powered, self._brake)
-        link = self._dir * self._gear * torque + self._noise
+        link = self._dir * self._gear * torque + self._noise + self.external_torque
         self._states, self._truth = None, None
         self._plant.step(link, max(1, round(dt / self.profile.timestep)))
 

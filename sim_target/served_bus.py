@@ -12,7 +12,10 @@ session is deterministic for its seed.
 
 Only the waiting is cooperative: what the controller sends, receives, filters and times out on
 is the wrapped bus's. A timeout still elapses on the wall clock when nothing comes (a drive that
-does not answer).
+does not answer) — unless ``sole_peer``: the served cabinet is the only other node on the
+channel, so once it has been served nothing more can come, and a wait ends at once (in the
+lock-step's virtual time a timeout takes no time; a dead drive then costs no wall time per
+cycle, where it cost the TPDO timeout).
 """
 
 from __future__ import annotations
@@ -26,14 +29,20 @@ import can
 class ServedBus(can.BusABC):
     """``bus`` (python-can) with ``serve()`` called before every wait for a frame."""
 
-    def __init__(self, bus: can.BusABC, serve: Callable[[], object], **kwargs: Any) -> None:
+    def __init__(self, bus: can.BusABC, serve: Callable[[], object], *, sole_peer: bool = False,
+                 **kwargs: Any) -> None:
         self._inner = bus
         self._serve = serve
+        self._sole_peer = sole_peer
         super().__init__(channel=bus.channel_info, **kwargs)
         self.channel_info = f"served {bus.channel_info}"
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._inner.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        # python-can's recv calls _recv_internal again until the timeout has elapsed
+        return super().recv(0.0 if self._sole_peer else timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self._inner.recv(0.0)

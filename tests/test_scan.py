@@ -181,9 +181,10 @@ def test_scan_finds_exactly_the_cabinet_read_only(
         check_identity(found, cabinet_config, NmtState.PRE_OPERATIONAL)
         counts = check_read_only(sniffer.take(), nodes)
         # 0x1000 to every candidate; per node found 0x1018:1..4 and 0x1008 (initiate), and 0x1008
-        # (32 bytes) in five segments.
+        # (32 bytes) in five segments; before guarding a node, its guard time 0x100C (a scan
+        # must not start life guarding; the virtual drive has no 0x100C, the abort says so).
         n = len(nodes)
-        assert counts["upload_initiate"] == len(CANDIDATES) + 5 * n
+        assert counts["upload_initiate"] == len(CANDIDATES) + 6 * n
         assert counts["upload_segment"] == 5 * n
         assert counts["guard_rtr"] == n
 

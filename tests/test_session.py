@@ -168,7 +168,8 @@ def test_the_report_reads_the_figures_back_from_the_log(learned: Learned,
 
     series = session_series(learned.result.log.path)
     assert [b.index for b in series.trials] == [-2, -1, 0, 1]
-    assert series.trials[1].end_s <= 0.0 == series.trials[2].start_s
+    assert series.trials[2].start_s == 0.0
+    assert series.trials[1].end_s == pytest.approx(0.0, abs=1e-9)  # ends where trial 0 starts
     for band, r in zip(series.trials[2:], learned.result.trials, strict=True):
         assert band.max_mm == pytest.approx(r.max_mm, rel=1e-9)
     out = tmp_path / "session.png"

@@ -123,7 +123,7 @@ def test_every_field_round_trips_through_the_public_reader(tmp_path: Path) -> No
     assert event["timestamp"] == {"sec": 0, "nsec": 2_500_000}
     assert {c.topic: info.schemas[c.schema_id].name for c in info.channels.values()} == {
         "/hil/cycle": "hil/msg/Cycle", "/sim/tcp_truth": "hil/msg/TcpTruth",
-        "/hil/trial": "hil/msg/Trial", "/hil/events": "foxglove.Log",
+        "/hil/trial": "hil/msg/Trial", "/hil/events": "foxglove.Log", "/sim/faults": "foxglove.Log",
         "/tracker/raw": "hil/msg/TrackerSample", "/drives/status": "hil.DriveStatus",
         **dict.fromkeys(("/viz/reference", "/viz/measured", "/viz/truth"),
                         "foxglove.PoseInFrame")}

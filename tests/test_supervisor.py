@@ -37,12 +37,15 @@ def test_a_drive_fault_stops_with_its_text() -> None:
 
 def test_single_lost_tpdos_are_bridged_a_burst_stops() -> None:
     sup = _sup()
-    for _ in range(5):  # isolated losses: bridged and counted
+    for _ in range(5):  # isolated losses: bridged, counted, and noted each
         sup.check_report(_report((0x181,)), 0.0)
         sup.check_report(_report(), 0.0)
-    assert sup.lost_tpdo_cycles == 5 and not sup.events
+    assert sup.lost_tpdo_cycles == 5 and [e.kind for e in sup.events] == ["bus"] * 5
+    assert "0x181 missing: bridged" in sup.events[0].text
+    # a run of losses is noted once, at its start
     sup.check_report(_report((0x181,)), 0.0)
     sup.check_report(_report((0x181,)), 0.0)
+    assert len(sup.events) == 6
     with pytest.raises(SafetyStop, match="0x181 missing 3 cycles in a row"):
         sup.check_report(_report((0x181,)), 0.0)
 

@@ -27,10 +27,13 @@ def bus_kwargs(config: BusConfig) -> dict[str, Any]:
 
 
 def open_bus(config: BusConfig, **overrides: Any) -> can.BusABC:
-    """A python-can bus for ``config``; BusError names the interface and channel on failure."""
+    """A python-can bus for ``config``; BusError names the interface and channel on failure.
+
+    The cabinet file is the whole configuration: python-can's own config files (~/.canrc,
+    can.ini) and ``CAN_*`` environment variables are not merged in."""
     kwargs = {**bus_kwargs(config), **overrides}
     try:
-        return can.Bus(**kwargs)
+        return can.Bus(ignore_config=True, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise BusError(
             f"cannot open CAN bus {config.interface}:{config.channel}: {exc}") from exc

@@ -37,7 +37,12 @@ class ObjectInfo:
         return "w" in self.access
 
 
-Dictionary = dict[ObjectKey, ObjectInfo]
+class Dictionary(dict[ObjectKey, ObjectInfo]):
+    """Flattened object dictionary; ``source`` is the EDS file it was read from (for messages)."""
+
+    def __init__(self, source: str = "") -> None:
+        super().__init__()
+        self.source = source
 
 
 @functools.lru_cache(maxsize=32)
@@ -48,13 +53,14 @@ def _load(path: str, node_id: int) -> Dictionary:
         raise ConfigError(f"{path}: EDS file not found") from None
     except Exception as exc:  # the importer raises many kinds; name the file and cause
         raise ConfigError(f"{path}: cannot read EDS: {exc}") from exc
-    result: Dictionary = {}
+    result = Dictionary(path)
     for obj in od.values():
         members = [obj] if isinstance(obj, cod.ODVariable) else list(obj.values())
         for var in members:
+            where = f"{path}: object 0x{var.index:04X}:{var.subindex:02X} ({var.qualname})"
             if var.data_type is None:
-                raise ConfigError(f"{path}: object 0x{var.index:04X}:{var.subindex:02X} has no "
-                                  "DataType")
+                raise ConfigError(f"{where} has no DataType")
+            _check_default(var, where)
             default = var.default
             if isinstance(default, bytes) and var.data_type == 0x09:
                 default = default.decode("ascii", errors="replace")
@@ -62,6 +68,22 @@ def _load(path: str, node_id: int) -> Dictionary:
                 (var.index, var.subindex), var.qualname, var.data_type, var.access_type,
                 bool(var.pdo_mappable), default, var.min, var.max)
     return result
+
+
+def _check_default(var: cod.ODVariable, where: str) -> None:
+    """The importer drops a DefaultValue it cannot parse (the drive would start from 0): refuse
+    it, and a numeric default outside the object's LowLimit..HighLimit."""
+    raw = getattr(var, "default_raw", None)
+    if var.default is None and isinstance(raw, str) and raw.strip():
+        hint = " (an unknown DataType is read as DOMAIN)" if var.data_type == 0x0F else ""
+        raise ConfigError(f"{where}: DefaultValue = {raw!r} is not a value of DataType "
+                          f"0x{var.data_type:04X}{hint}")
+    value = var.default
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        low, high = var.min, var.max
+        if (low is not None and value < low) or (high is not None and value > high):
+            raise ConfigError(f"{where}: DefaultValue = {raw} is outside LowLimit..HighLimit "
+                              f"= {low}..{high}")
 
 
 def load_dictionary(path: str | Path, node_id: int) -> Dictionary:
@@ -73,5 +95,6 @@ def lookup(dictionary: Dictionary, key: ObjectKey, where: str) -> ObjectInfo:
     try:
         return dictionary[key]
     except KeyError:
+        source = getattr(dictionary, "source", "")
         raise ConfigError(f"{where}: object 0x{key[0]:04X}:{key[1]:02X} is not in the drive's "
-                          "EDS") from None
+                          f"EDS{f' {source}' if source else ''}") from None

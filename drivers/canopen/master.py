@@ -106,7 +106,11 @@ class Master:
 
     # -- lifecycle ------------------------------------------------------------------------------
     def configure(self, *, reset: bool = True) -> None:
-        """Open the bus, reset and identify every node, commission it. Raises on any failure."""
+        """Open the bus, reset and identify every node, commission it. Raises on any failure.
+
+        The commissioning plan is built (and its values checked) before the bus is opened: a
+        bad configuration is refused with nothing sent."""
+        writes = commissioning_plan(self.cabinet, axis_layouts(self.cabinet))
         if self._bus is None:
             self._bus = open_bus(self.cabinet.bus)
         if self.cabinet.bus.filter:
@@ -120,8 +124,7 @@ class Master:
         for axis in self.axes:
             self._identify(axis)
         self.initial_faults = self._read_faults()
-        layouts = axis_layouts(self.cabinet)
-        for write in commissioning_plan(self.cabinet, layouts):
+        for write in writes:
             self.sdo[write.node_id].write(write.index, write.subindex, write.data_type,
                                           write.value)
         log.info("commissioned %d drives", len(self.axes))
@@ -265,7 +268,8 @@ class Master:
         for node in report.lost_nodes:
             axis = self._axis(node)
             report.faults.append(DriveTimeoutError(
-                f"axis {axis.name} (node {node}): heartbeat lost", node_id=node, code=0x8130,
+                f"axis {axis.name} (node {node}): heartbeat lost (0x8130: life guard error or "
+                "heartbeat error)", node_id=node, code=0x8130,
                 meaning="life guard error or heartbeat error"))
         report.events = net.drain_events()
         return report
@@ -369,17 +373,19 @@ class Master:
         """Cycle until ``done()`` or a fault; raises with the reason. Returns cycles used.
 
         ``each_cycle`` runs after every collect, before the send (e.g. to keep a gravity
-        feedforward going while the drives enable).
+        feedforward going while the drives enable). The cycle that finds ``done()`` is sent
+        too, so the bus never skips a cycle between this and whatever cycles next.
         """
         for k in range(max_cycles):
             report = self.collect()
             if report.faults:
                 raise report.faults[0]
-            if done():
-                return k
+            finished = done()
             if each_cycle is not None:
                 each_cycle()
             self.send()
+            if finished:
+                return k
         states = ", ".join(f"{a.name}: {p.state.name if p.state else 'no statusword'}"
                            for a, p in zip(self.axes, self.proxies, strict=True))
         raise DriveTimeoutError(f"{what} not done within {max_cycles} cycles ({states})")

@@ -19,7 +19,7 @@ import can
 from drivers.canopen import cob, emcy, nmt
 from drivers.canopen.bus import frame
 from drivers.canopen.heartbeat import HeartbeatConsumer
-from drivers.errors import BusError
+from drivers.errors import BusError, ConfigError
 
 Clock = Callable[[], int]  # integer nanoseconds
 
@@ -82,7 +82,12 @@ class Network:
         except can.CanError as exc:
             raise BusError(f"cannot send frame 0x{can_id:03X}: {exc}") from exc
 
-    def send_nmt(self, command: nmt.NmtCommand, node_id: int = nmt.ALL_NODES) -> None:
+    def send_nmt(self, command: nmt.NmtCommand, node_id: int) -> None:
+        """An NMT command to one of this network's nodes. Never broadcast: a command to node
+        0 would also reach drives that the cabinet does not list."""
+        if node_id not in self.node_ids:
+            raise ConfigError(f"NMT {command.name} to node {node_id}: not a node of this "
+                              f"network (nodes {', '.join(map(str, sorted(self.node_ids)))})")
         self.send(cob.NMT, nmt.encode_command(command, node_id))
 
     # -- receiving ----------------------------------------------------------------------------

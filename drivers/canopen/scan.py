@@ -77,7 +77,7 @@ def scan(bus: can.BusABC, nodes: Iterable[int] = range(1, 128), *, timeout: floa
                 nmt.NmtState.PRE_OPERATIONAL if state == nmt.NmtState.BOOTUP else state)
     for info in found.values():
         _read_identity(network, info, timeout)
-        if info.nmt_state is None:
+        if info.nmt_state is None and _guarding_off(network, info, timeout):
             info.nmt_state = _guard(network, info.node_id, timeout)
     return [found[n] for n in sorted(found)]
 
@@ -109,6 +109,23 @@ def _read_identity(network: Network, info: NodeInfo, timeout: float) -> None:
         pass  # 0x1008 is optional
     except DriveError as exc:
         info.error = info.error or f"0x1008: {exc}"
+
+
+def _guarding_off(network: Network, info: NodeInfo, timeout: float) -> bool:
+    """True if a node-guarding request may be sent: under CiA 301 the first request starts
+    life guarding on a node whose guard time (0x100C) and life time factor (0x100D) are both
+    set, and that node faults (life guard error, 0x1029) once the scan stops guarding it."""
+    client = SdoClient(info.node_id, network, timeout=timeout)
+    try:
+        guard_ms = client.read(0x100C, 0, DataType.UNSIGNED16)
+        factor = client.read(0x100D, 0, DataType.UNSIGNED8)
+    except DriveError:
+        return True  # no such objects: the node does no life guarding
+    if isinstance(guard_ms, int) and isinstance(factor, int) and guard_ms and factor:
+        info.error = info.error or (f"node guarding configured (0x100C = {guard_ms} ms, 0x100D "
+                                    f"= {factor}): not guarded by a scan, NMT state unknown")
+        return False
+    return True
 
 
 def _guard(network: Network, node_id: int, timeout: float) -> nmt.NmtState | None:

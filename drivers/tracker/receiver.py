@@ -15,12 +15,22 @@ expected sequence is a ``duplicate`` if it was delivered recently, else ``late``
 dropped. A jump by more than ``resync_threshold`` either way (a restarted sender, or an outage
 of more than that many datagrams) resynchronises on the new sequence (counted in ``resync``,
 not in ``lost``).
+
+Bounded work (STYLE §6): one :meth:`TrackerSource.read` takes at most ``max_per_read`` datagrams;
+a flood waits in the socket buffer, is taken over the following reads, and what the buffer could
+not hold is dropped by the operating system and counted in ``overflow`` (Linux). The cheapest
+refusals come first: the source address, the size, a byte-for-byte repeat of the last datagram
+taken (a stuck sender or a flood of copies: a ``duplicate`` without decoding it) and, when a
+``sender_id`` is set, the sender id in the header, read before the CRC is checked (a datagram
+of another sender is ``foreign_sender`` whatever else is wrong with it).
 """
 
 from __future__ import annotations
 
 import contextlib
 import socket
+import struct
+import sys
 import time
 import warnings
 from abc import ABC, abstractmethod
@@ -31,13 +41,16 @@ from types import TracebackType
 from typing import Any, Self
 
 from drivers.errors import TrackerError
-from drivers.tracker.codec import MAX_DATAGRAM, Datagram, PacketError, Sample, unpack
+from drivers.tracker.codec import HEADER, MAGIC, MAX_DATAGRAM, Datagram, PacketError, Sample, unpack
 
 Address = tuple[Any, ...]
 """A socket address as returned by ``recvfrom``; (host, port) for IPv4."""
 
 _MOD = 1 << 32
 _HALF = 1 << 31
+_SENDER = slice(8, 12)  # the header's sender_id field (u32, little-endian)
+_SO_MEMINFO = 55  # Linux: getsockopt(SOL_SOCKET, SO_MEMINFO) -> u32[SK_MEMINFO_VARS]
+_MEMINFO = struct.Struct("<9I")  # ... of which index 8 is SK_MEMINFO_DROPS
 
 
 @dataclass
@@ -45,8 +58,9 @@ class Counters:
     """Datagram counts since the source was opened (mutable state, not configuration).
 
     The codec reasons (``short`` … ``reserved``) count datagrams that failed to decode;
-    ``lost`` counts sequence numbers never received; ``samples`` counts delivered samples,
-    every other field counts datagrams.
+    ``lost`` counts sequence numbers never received; ``overflow`` counts datagrams the operating
+    system dropped because the socket buffer was full (a flood; Linux only, else 0), whoever
+    sent them; ``samples`` counts delivered samples, every other field counts datagrams.
     """
 
     short: int = 0
@@ -64,14 +78,16 @@ class Counters:
     lost: int = 0
     oversize: int = 0
     resync: int = 0
+    overflow: int = 0
     datagrams: int = 0
     samples: int = 0
 
     @property
     def rejected(self) -> int:
-        """Datagrams received but dropped, for any reason (``lost`` not included)."""
+        """Datagrams received but dropped, for any reason (``lost`` and ``overflow``, never
+        received, not included)."""
         return sum(v for k, v in asdict(self).items()
-                   if k not in ("lost", "resync", "datagrams", "samples"))
+                   if k not in ("lost", "resync", "overflow", "datagrams", "samples"))
 
     def as_dict(self) -> dict[str, int]:
         """The counters by name."""
@@ -136,6 +152,7 @@ class TrackerSource(ABC):
         self._held: dict[int, _Held] = {}  # at most reorder_window - 1 entries
         self._recent: deque[int] = deque(maxlen=4 * reorder_window)  # delivered sequences
         self._recent_set: set[int] = set()
+        self._last_raw: bytes | None = None  # the last datagram taken (held or delivered)
         self._closed = False
 
     # -- the backend hook -------------------------------------------------------------------
@@ -146,6 +163,11 @@ class TrackerSource(ABC):
 
     def _close(self) -> None:  # noqa: B027 - optional hook
         """Release the backend's resources; called once by :meth:`close`."""
+
+    def _dropped(self) -> int | None:
+        """Datagrams the backend dropped since it was opened (a full buffer), or ``None`` if it
+        cannot tell; asked after each read that took a datagram."""
+        return None
 
     # -- public policy ----------------------------------------------------------------------
     @property
@@ -170,12 +192,18 @@ class TrackerSource(ABC):
             raise TrackerError("tracker source is closed")
         out: list[Received] = []
         wait = max(0.0, timeout)
+        taken = 0
         for _ in range(self.max_per_read):
             got = self._recv_datagram(wait)
             if got is None:
                 break
             wait = 0.0
+            taken += 1
             self._accept(got[0], got[1], self._clock(), out)
+        if taken:
+            dropped = self._dropped()
+            if dropped is not None:
+                self.counters.overflow = dropped
         self._expire(self._clock(), out)
         return out
 
@@ -214,17 +242,24 @@ class TrackerSource(ABC):
         if len(data) > self.max_datagram:
             c.oversize += 1
             return
+        if data == self._last_raw:  # its sequence number is held or was just delivered
+            c.duplicate += 1
+            return
+        sender = self.sender_id
+        if (sender is not None and len(data) >= HEADER.size and data[:4] == MAGIC
+                and int.from_bytes(data[_SENDER], "little") != sender):
+            c.foreign_sender += 1
+            return
         try:
             d = unpack(data)
         except PacketError as exc:
             setattr(c, exc.reason, getattr(c, exc.reason) + 1)
             return
-        if self.sender_id is not None and d.sender_id != self.sender_id:
-            c.foreign_sender += 1
-            return
-        self._sequence(_Held(recv_ns, d, recv_ns), out)
+        if self._sequence(_Held(recv_ns, d, recv_ns), out):
+            self._last_raw = data
 
-    def _sequence(self, item: _Held, out: list[Received]) -> None:
+    def _sequence(self, item: _Held, out: list[Received]) -> bool:
+        """Hold or deliver ``item`` in sequence order; False if it is dropped (counted)."""
         c = self.counters
         seq = item.datagram.sequence
         if self._next is None:
@@ -242,23 +277,25 @@ class TrackerSource(ABC):
                 self._recent_set.clear()
                 self._held[seq] = item
                 self._release(out)
+                return True
             else:
                 c.late += 1
-            return
+            return False
         if seq in self._held:
             c.duplicate += 1
-            return
+            return False
         if ahead > self.resync_threshold:
             c.resync += 1
             self._flush(out)
             self._next = seq
             self._held[seq] = item
             self._release(out)
-            return
+            return True
         if ahead >= self.reorder_window:  # move the window so that seq is its last slot
             self._skip_to((seq - self.reorder_window + 1) % _MOD, out)
         self._held[seq] = item
         self._release(out)
+        return True
 
     def _release(self, out: list[Received]) -> None:
         """Deliver held datagrams from the next expected sequence on, while contiguous."""
@@ -361,6 +398,16 @@ class UdpTrackerSource(TrackerSource):
         except (BlockingIOError, TimeoutError, ConnectionError):
             return None
         return data, address
+
+    def _dropped(self) -> int | None:
+        """The kernel's drop count of the socket (``SK_MEMINFO_DROPS``), Linux only."""
+        if sys.platform != "linux":
+            return None
+        try:
+            info = self._sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size)
+        except OSError:
+            return None
+        return int(_MEMINFO.unpack_from(info)[8]) if len(info) >= _MEMINFO.size else None
 
     def _close(self) -> None:
         self._sock.close()

@@ -20,6 +20,19 @@ times are mapped into the tracker clock by the clock estimator at the query. Bot
 same model: the mapping is affine with slope ``1 + drift`` (20 µs/s drift scales velocities by
 2e-5, far below the noise).
 
+Tracker trouble that the chi-square gate alone does not catch (issue 8) makes the output invalid
+for as long as it lasts, so that nothing learns from it (``Estimate.valid`` is "usable for
+learning and control"; ``Estimate.status`` says why not):
+
+* a **degraded** stream (a noise burst the tracker still flags VALID): the mean normalised
+  innovation squared over the last ``nis_window`` samples, each capped at the gate, exceeds
+  ``nis_limit`` (its expectation is 3, the chi-square mean for 3 dof);
+* a **frozen** stream (fresh timestamps, one position repeated bit for bit): impossible for a
+  tracker whose noise has been seen, see ``frozen_after``;
+* a **clock** step: a timestamp that goes back (the receiver orders the stream by sequence
+  number, so only the clock can do that) or one earlier than the delay floor (synchronised, see
+  :class:`SynchronizedClock`) or the clock envelope (estimated) allows.
+
 Nothing here raises inside the cycle: :meth:`Resampler.ingest` counts what it discards and
 :meth:`Resampler.estimate` returns a ``valid`` flag. Only the configuration raises
 (:class:`~drivers.errors.ConfigError`).
@@ -30,6 +43,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Literal
 
 import numpy as np
@@ -62,6 +76,19 @@ class Measurement:
     arrival_ns: int
 
 
+class EstimateStatus(IntEnum):
+    """Why an estimate is (in)valid; ``OK`` iff ``Estimate.valid``."""
+
+    OK = 0
+    NO_TRACK = 1  #: no measurement since the start, a beam break, a gap or a re-lock
+    WARMING_UP = 2  #: fewer than ``warmup_samples`` since the filter (re)started
+    TOO_OLD = 3  #: the last accepted measurement is older than the limit
+    DEGRADED = 4  #: the stream scatters beyond its σ (windowed NIS above ``nis_limit``)
+    FROZEN = 5  #: the stream repeats one position bit for bit
+    CLOCK = 6  #: the timestamps disagree with the synchronised clock (a step, re-locking)
+    OUT_OF_WINDOW = 7  #: smoothed only: the query is not (yet) within the smoother's window
+
+
 @dataclass(frozen=True, slots=True)
 class Estimate:
     """A position estimate at one controller time.
@@ -69,15 +96,18 @@ class Estimate:
     Attributes:
         position: ``(3,)`` m (NaN when not ``valid``).
         covariance: ``(3, 3)`` m² (NaN when not ``valid``).
-        valid: usable for control; false during a beam break, after a gap, before warm-up.
+        valid: usable for learning and control; false during a beam break, after a gap, before
+            warm-up, and while the stream is degraded, frozen or off the clock.
         age_s: controller time minus the acquisition time of the last accepted measurement, s
             (includes the transport latency); ``inf`` if there is none.
+        status: why it is (in)valid.
     """
 
     position: np.ndarray
     covariance: np.ndarray
     valid: bool
     age_s: float
+    status: EstimateStatus = EstimateStatus.OK
 
 
 @dataclass(frozen=True)
@@ -111,8 +141,27 @@ class ResamplerConfig:
         clock_jump_s: a sample whose ``arrival - t`` lies this far below the clock envelope
             (impossible for a delay), or this far above it for ``clock_jump_confirm``
             samples in a row, is a jump of a clock: the clock fit and the track restart and
-            the output is invalid until the filter has warmed up again, s.
-        clock_jump_confirm: consecutive samples above the envelope that confirm a jump.
+            the output is invalid until the filter has warmed up again, s. So is a timestamp
+            that goes back (the receiver orders the stream by sequence number). For a
+            synchronised clock, samples this much later than the delay floor are refused (see
+            :class:`SynchronizedClock`).
+        clock_jump_confirm: consecutive samples above the envelope that confirm a jump (and,
+            for a synchronised clock, consecutive consistent samples off the clock that confirm a
+            step, see :class:`SynchronizedClock`).
+        clock_tolerance_s: a sample that arrives this much earlier than the delay floor (a
+            synchronised clock) or the clock envelope (an estimated one, once its first block
+            closed) allows is time-stamped ahead: the tracker clock stepped, s.
+        nis_window: samples (after warm-up) over which the NIS is averaged to tell a degraded
+            stream.
+        nis_limit: the stream is degraded while that mean, each NIS capped at the gate (so that
+            a lone outlier weighs as much as any gated sample), exceeds this; 3 is its
+            expectation (3 dof), the default 6 means a scatter about √2 times the σ the tracker
+            claims (``inf`` disables). A window of 20 and a limit of 6 find a burst after 3 to 4
+            gated samples, and 2 outliers of 20 samples rarely reach it.
+        frozen_after: a stream that has shown its noise (this many consecutive samples each
+            differing from the one before) and then repeats one position bit for bit this many
+            times in a row is frozen: its samples are refused until the position changes, and
+            the filter restarts then (0 disables). Gaussian noise never repeats a float64.
         clock: ``"estimate"``: the tracker runs free and its clock is estimated from arrivals
             (:class:`ClockEstimator`); ``"synchronized"``: its timestamps are controller time
             (the tracker is triggered by the controller or synchronised by PTP), nothing is
@@ -136,6 +185,10 @@ class ResamplerConfig:
     clock_forgetting: float = 0.98
     clock_jump_s: float = 0.02
     clock_jump_confirm: int = 50
+    clock_tolerance_s: float = 0.0005
+    nis_window: int = 20
+    nis_limit: float = 6.0
+    frozen_after: int = 3
     clock: Literal["estimate", "synchronized"] = "estimate"
 
     def __post_init__(self) -> None:
@@ -161,6 +214,11 @@ class ResamplerConfig:
         need(0.5 <= self.clock_forgetting <= 1.0, "clock_forgetting", "in [0.5, 1]")
         need(0.0 < self.clock_jump_s <= 10.0, "clock_jump_s", "in (0, 10] s")
         need(1 <= self.clock_jump_confirm <= 10_000, "clock_jump_confirm", "in [1, 10000]")
+        need(0.0 < self.clock_tolerance_s <= self.clock_jump_s, "clock_tolerance_s",
+             "in (0, clock_jump_s] s")
+        need(1 <= self.nis_window <= 10_000, "nis_window", "in [1, 10000]")
+        need(self.nis_limit > 3.0, "nis_limit", "> 3 (the expected NIS; inf disables)")
+        need(0 <= self.frozen_after <= 10_000, "frozen_after", "in [0, 10000] (0: off)")
         need(self.clock in ("estimate", "synchronized"), "clock", '"estimate" or "synchronized"')
 
 
@@ -216,6 +274,11 @@ class ClockEstimator:
         """True once at least one sample has been observed."""
         return self._t_ref is not None
 
+    @property
+    def fitted(self) -> bool:
+        """True once the first block has closed: the envelope is a fit, not a running minimum."""
+        return self._blocks > 0
+
     def observe(self, t_ns: int, arrival_ns: int) -> None:
         """Feed one sample's tracker timestamp and host arrival time (ns)."""
         d = arrival_ns - t_ns
@@ -266,39 +329,118 @@ class ClockEstimator:
         return self._t_ref + round((rel - self._a_ns) / (1.0 + self._b))
 
 
+class _Sync(IntEnum):
+    """What a :class:`SynchronizedClock` makes of one sample's timestamp."""
+
+    IN = 0  #: on the clock: take it
+    STEP = 1  #: the timestamps stepped (found now): refuse it, measure the step
+    OFF = 2  #: refuse it while the step is being measured
+    LATE = 3  #: later than ``clock_jump_s`` behind the delay floor: too old to use, refuse it
+    RELOCK = 4  #: the step is measured and the offset moved: take it, on a new track
+
+
 class SynchronizedClock:
-    """The clock map of a tracker whose timestamps are controller time: the identity.
+    """The clock map of a tracker whose timestamps are controller time: the identity, up to the
+    offset of re-locked steps.
 
     Same interface as :class:`ClockEstimator`; ``residual_ns`` is the transport delay beyond
-    ``nominal_latency_s`` (>= 0 up to jitter), so clock jumps are still detected.
+    ``nominal_latency_s`` (>= 0 up to jitter when the latency is configured right), and
+    :meth:`check` rules on each sample before it is used.
+
+    A synchronised clock that jumped. The timestamps of a tracker triggered by the controller or
+    synchronised by PTP are controller time. When they step, the synchronisation broke (PTP
+    stepped the tracker's clock, its time base was reset) while the samples are still taken when
+    they were: only their labels moved, and every delay ``r = arrival − t − nominal_latency``
+    moves by the step. The delay floor is the smallest ``r`` taken, learnt over the first
+    ``clock_jump_confirm`` samples and lowered by any smaller one since. A step is certain, and
+    only then re-locked, when the timestamps themselves prove it:
+
+    * **ahead**: ``r`` below the floor by more than ``clock_tolerance_s``; no transport delivers
+      faster than it ever did;
+    * **behind**: a timestamp earlier than the one before (or equal, with another position);
+      the receiver releases datagrams in sequence order, so only the clock can do that.
+
+    From that sample on, samples are refused (the estimate is invalid, status ``CLOCK``) while
+    ``clock_jump_confirm`` of them, agreeing within ``clock_jump_s``, measure the step as the
+    shift of the delay floor (exact: the transport did not change). Then the offset moves by the
+    step, the filter restarts, and the estimate is valid after its warm-up. A stream that only
+    arrives later is never re-locked: a longer delay looks the same, and re-locking on it would
+    pass stale samples off as fresh. A sample more than ``clock_jump_s`` later than the floor is
+    refused as too old to use (a delay beyond ``max_gap_s`` makes the estimate too old anyway).
+
+    Not seen: a step ahead smaller than ``clock_tolerance_s`` (it shifts the estimate by at most
+    that), and a step behind during an outage longer than the step (the timestamps go on
+    increasing; the stream looks late and stays refused, or too old, until synchronised again).
     """
 
     drift = 0.0
 
     def __init__(self, config: ResamplerConfig) -> None:
         self._latency_ns = round(config.nominal_latency_s * _NS)
+        self._tolerance_ns = round(config.clock_tolerance_s * _NS)
+        self._late_ns = round(config.clock_jump_s * _NS)
+        self._confirm = config.clock_jump_confirm
         self._seen = False
+        self.offset_ns = 0  # controller minus tracker time, ns (0: as configured)
+        self._floor: int | None = None  # the smallest delay r taken, ns
+        self._taken = 0  # samples taken (the floor is learnt over the first _confirm)
+        self._run = 0  # samples measuring a step (0: none)
+        self._lo = self._hi = 0  # range of r over them, ns
 
     @property
     def ready(self) -> bool:
         """True once at least one sample has been observed."""
         return self._seen
 
+    @property
+    def pending(self) -> bool:
+        """True while a step of the timestamps is being measured (samples are refused)."""
+        return self._run > 0
+
     def observe(self, t_ns: int, arrival_ns: int) -> None:
         """Note a sample (nothing to estimate)."""
         self._seen = True
 
+    def check(self, t_ns: int, arrival_ns: int, back: bool) -> _Sync:
+        """The ruling on a sample (see the class docstring); ``back``: its timestamp went back
+        (earlier than the one before, or equal with another position)."""
+        r = arrival_ns - t_ns - self._latency_ns - self.offset_ns
+        floor = self._floor
+        if floor is None:
+            self._floor, self._taken = r, 1
+            return _Sync.IN
+        if not self._run:
+            if not (back or (self._taken >= self._confirm and r < floor - self._tolerance_ns)):
+                if r > floor + self._late_ns:
+                    return _Sync.LATE
+                if r < floor:
+                    self._floor = r
+                self._taken += 1
+                return _Sync.IN
+            self._run, self._lo, self._hi = 1, r, r
+            return _Sync.STEP if self._confirm > 1 else self._relock(floor)
+        if max(self._hi, r) - min(self._lo, r) > self._late_ns:  # not one step: measure anew
+            self._run, self._lo, self._hi = 0, r, r
+        self._run += 1
+        self._lo, self._hi = min(self._lo, r), max(self._hi, r)
+        return _Sync.OFF if self._run < self._confirm else self._relock(floor)
+
+    def _relock(self, floor: int) -> _Sync:
+        self.offset_ns += self._lo - floor
+        self._run = 0
+        return _Sync.RELOCK
+
     def residual_ns(self, t_ns: int, arrival_ns: int) -> float:
         """Transport delay beyond the nominal latency, ns."""
-        return float(arrival_ns - t_ns - self._latency_ns)
+        return float(arrival_ns - t_ns - self._latency_ns - self.offset_ns)
 
     def to_controller(self, t_ns: int) -> int:
-        """Tracker time is controller time."""
-        return t_ns
+        """Tracker time → controller time (tracker time plus the re-locked offset), ns."""
+        return t_ns + self.offset_ns
 
     def to_tracker(self, t_ctrl_ns: int) -> int:
-        """Controller time is tracker time."""
-        return t_ctrl_ns
+        """Controller time → tracker time, ns."""
+        return t_ctrl_ns - self.offset_ns
 
 
 def make_clock(config: ResamplerConfig) -> ClockEstimator | SynchronizedClock:
@@ -317,7 +459,12 @@ class ResamplerCounters:
         gaps: re-initialisations after a timestamp gap longer than ``max_gap_s``.
         invalid: measurements flagged invalid (beam broken, bad status) or non-finite.
         stale: measurements not newer than the last one (duplicates, out of order).
-        clock_jumps: restarts after a jump of the tracker (or host) clock.
+        clock_jumps: jumps of the tracker (or host) clock: restarts of the clock estimate, or
+            steps of a synchronised clock (each re-locked after ``clock_jump_confirm`` samples).
+        clock_rejected: measurements refused by a synchronised clock: while a step is measured,
+            or later than ``clock_jump_s`` behind the delay floor.
+        frozen: measurements refused because the stream repeats one position bit for bit.
+        degraded: measurements taken while the windowed NIS said the stream is degraded.
     """
 
     accepted: int = 0
@@ -327,6 +474,9 @@ class ResamplerCounters:
     invalid: int = 0
     stale: int = 0
     clock_jumps: int = 0
+    clock_rejected: int = 0
+    frozen: int = 0
+    degraded: int = 0
 
 
 @dataclass(slots=True)
@@ -387,12 +537,29 @@ class Resampler:
         self._kf.H = h
         self._g = h.copy()  # (3, n) position-from-state map for a prediction of dt
         self.clock: ClockEstimator | SynchronizedClock = make_clock(cfg)
+        self._sync = self.clock if isinstance(self.clock, SynchronizedClock) else None
         self.counters = ResamplerCounters()
         self._jump_ns = cfg.clock_jump_s * _NS
+        self._tolerance_ns = cfg.clock_tolerance_s * _NS
         self._above = 0  # consecutive samples far above the clock envelope
         self._track: _Track | None = None
         self._nis_sum = 0.0
         self._nis_count = 0
+        # degraded stream: the last nis_window post-warm-up NIS (capped), their sum and limit
+        self._nis_ring = [3.0] * cfg.nis_window  # starts at the expectation
+        self._nis_at = 0
+        self._nis_window_sum = 3.0 * cfg.nis_window
+        self._nis_window_limit = cfg.nis_limit * cfg.nis_window
+        self._degraded = False
+        self._degraded_ns = -(2**62)  # tracker time of the last sample taken while degraded
+        self._prev_t = -(2**63)  # timestamp and position of the last sample, valid or not
+        self._prev_p: list[float] = []
+        # frozen stream: the last valid position, repeats of it and distinct ones in a row
+        self._valid_p: list[float] | None = None
+        self._repeats = 0
+        self._distinct = 0
+        self._noisy = False  # the stream has shown its noise (frozen_after distinct in a row)
+        self._frozen = False
         self._transition(self._period_ns)  # precompute the nominal F and Q
 
     # ----------------------------------------------------------------------------- model
@@ -442,23 +609,41 @@ class Resampler:
     # ----------------------------------------------------------------------------- input
     def ingest(self, m: Measurement) -> None:
         """Feed one measurement (in stream order). Never raises for bad data; counts it."""
-        if self.clock.ready and self._clock_jumped(m):
-            self.counters.clock_jumps += 1
+        counters = self.counters
+        pos = np.asarray(m.position, dtype=float).reshape(3, 1)
+        p = pos.ravel().tolist()
+        # the receiver orders the stream: a timestamp going back is the clock stepping back
+        back = m.t_ns < self._prev_t or (m.t_ns == self._prev_t and p != self._prev_p)
+        self._prev_t, self._prev_p = m.t_ns, p
+        sync = self._sync
+        if sync is not None:
+            verdict = sync.check(m.t_ns, m.arrival_ns, back)
+            if verdict:
+                if verdict == _Sync.STEP:
+                    counters.clock_jumps += 1
+                if verdict != _Sync.RELOCK:
+                    counters.clock_rejected += 1
+                    return
+                self._track = None  # the old track is in the old time base
+        elif self.clock.ready and (back or self._clock_jumped(m)):
+            counters.clock_jumps += 1
             self.clock = make_clock(self.config)
             self._track = None  # its state is in the old time base: never carried over
             self._above = 0
         self.clock.observe(m.t_ns, m.arrival_ns)
         track = self._track
         if track is not None and m.t_ns <= track.t_ns:
-            self.counters.stale += 1
+            counters.stale += 1
             return
-        pos = np.asarray(m.position, dtype=float).reshape(3, 1)
         sig = np.asarray(m.sigma, dtype=float).reshape(3)
         sx, sy, sz = sig.tolist()
-        if not (m.valid and math.isfinite(float(pos.sum()) + sx + sy + sz)
+        if not (m.valid and math.isfinite(p[0] + p[1] + p[2] + sx + sy + sz)
                 and sx > 0 and sy > 0 and sz > 0):
-            self.counters.invalid += 1
+            counters.invalid += 1
             self._track = None  # never bridged: re-initialise on the next valid sample
+            return
+        if self._repeated(p):
+            counters.frozen += 1
             return
         r = np.zeros((3, 3))
         r.flat[::4] = sx * sx, sy * sy, sz * sz
@@ -467,7 +652,7 @@ class Resampler:
             return
         dt_ns = m.t_ns - track.t_ns
         if dt_ns > self._gap_ns:
-            self.counters.gaps += 1
+            counters.gaps += 1
             self._init(m.t_ns, pos, r)
             return
         kf = self._kf
@@ -482,26 +667,65 @@ class Resampler:
         si = _inv3(s)
         nis = float((y.T @ si @ y)[0, 0])
         track.t_ns = m.t_ns
-        if track.samples < self.config.warmup_samples or nis <= self._gate:
+        warm = track.samples >= self.config.warmup_samples
+        if warm:
+            self._watch_nis(nis, m.t_ns)
+        if not warm or nis <= self._gate:
             self._update(y, pht, s, si)
-            self.counters.accepted += 1
-            if track.samples >= self.config.warmup_samples:
+            counters.accepted += 1
+            if warm:
                 self._nis_sum += nis
                 self._nis_count += 1
             track.samples += 1
             track.rejected_in_row = 0
             track.t_accepted_ns = m.t_ns
         else:
-            self.counters.gated += 1
+            counters.gated += 1
             track.rejected_in_row += 1
             if track.rejected_in_row >= self.config.reopen_after:
-                self.counters.reopened += 1
+                counters.reopened += 1
                 self._init(m.t_ns, pos, r)
                 return
         # filterpy and _update rebind x and P (never write in place): references suffice
         track.window.append(_Step(m.t_ns, x_prior, p_prior, kf.x, kf.P, f))
         if len(track.window) > self._window_len:
             track.window.popleft()
+
+    def _repeated(self, p: list[float]) -> bool:
+        """True if valid position ``p`` ``(3,)`` m belongs to a frozen stream (``frozen_after``):
+        it repeats the one before bit for bit, as the last ``frozen_after`` did, after the
+        stream has shown its noise. The track is dropped when the stream freezes."""
+        n = self.config.frozen_after
+        if p != self._valid_p:
+            self._valid_p, self._repeats, self._frozen = p, 0, False
+            if not self._noisy:
+                self._distinct += 1
+                self._noisy = n > 0 and self._distinct >= n
+            return False
+        self._repeats += 1
+        self._distinct = 0
+        if not (self._noisy and self._repeats >= n):
+            return False
+        if not self._frozen:
+            self._frozen = True
+            self._track = None  # what it filtered of the repeats is not carried on
+        return True
+
+    def _watch_nis(self, nis: float, t_ns: int) -> None:
+        """Slide the degraded-stream window by one post-warm-up NIS (capped at the gate)."""
+        capped = nis if nis < self._gate else self._gate
+        ring, at = self._nis_ring, self._nis_at
+        self._nis_window_sum += capped - ring[at]
+        ring[at] = capped
+        at += 1
+        if at == len(ring):
+            at = 0
+            self._nis_window_sum = sum(ring)  # no drift of the running sum
+        self._nis_at = at
+        self._degraded = self._nis_window_sum > self._nis_window_limit
+        if self._degraded:
+            self.counters.degraded += 1
+            self._degraded_ns = t_ns
 
     def _update(self, y: np.ndarray, pht: np.ndarray, s: np.ndarray, si: np.ndarray) -> None:
         """The Kalman update of the filterpy filter from the gate's own products.
@@ -552,12 +776,24 @@ class Resampler:
         cov.flat[::4] += self._q_pos(dt)
         return pos, cov
 
-    def _invalid(self, age_s: float) -> Estimate:
-        return Estimate(np.full(3, np.nan), np.full((3, 3), np.nan), False, age_s)
+    def _invalid(self, age_s: float, status: EstimateStatus) -> Estimate:
+        return Estimate(np.full(3, np.nan), np.full((3, 3), np.nan), False, age_s, status)
+
+    @property
+    def stream_status(self) -> EstimateStatus:
+        """What is wrong with the stream now, ``OK`` if nothing (whatever the filter's state):
+        ``CLOCK``, ``FROZEN`` or ``DEGRADED``, in that order."""
+        if self._sync is not None and self._sync.pending:
+            return EstimateStatus.CLOCK
+        if self._frozen:
+            return EstimateStatus.FROZEN
+        return EstimateStatus.DEGRADED if self._degraded else EstimateStatus.OK
 
     def _clock_jumped(self, m: Measurement) -> bool:
-        residual = self.clock.residual_ns(m.t_ns, m.arrival_ns)
-        if residual < -self._jump_ns:
+        clock = self.clock
+        residual = clock.residual_ns(m.t_ns, m.arrival_ns)
+        if residual < (-self._tolerance_ns if isinstance(clock, ClockEstimator) and clock.fitted
+                       else -self._jump_ns):
             return True  # earlier than the latency floor allows: the tracker clock leapt ahead
         self._above = self._above + 1 if residual > self._jump_ns else 0
         return self._above >= self.config.clock_jump_confirm
@@ -566,16 +802,21 @@ class Resampler:
         """The causal estimate at controller time ``t_ctrl_ns`` (ns); does not modify the filter.
 
         Predicts the last filtered state to the tick. Invalid before warm-up, after a beam
-        break until re-acquisition and warm-up, and when the last accepted measurement is older
-        than ``max_gap_s + nominal_latency_s``.
+        break until re-acquisition and warm-up, when the last accepted measurement is older
+        than ``max_gap_s + nominal_latency_s``, and while :attr:`stream_status` is not ``OK``.
         """
         track = self._track
+        trouble = self.stream_status
         if track is None:
-            return self._invalid(math.inf)
+            return self._invalid(math.inf, trouble or EstimateStatus.NO_TRACK)
         t_trk = self.clock.to_tracker(t_ctrl_ns)
         age_s = (t_trk - track.t_accepted_ns) / _NS
-        if track.samples < self.config.warmup_samples or age_s > self._valid_age_s:
-            return self._invalid(age_s)
+        if trouble:
+            return self._invalid(age_s, trouble)
+        if track.samples < self.config.warmup_samples:
+            return self._invalid(age_s, EstimateStatus.WARMING_UP)
+        if age_s > self._valid_age_s:
+            return self._invalid(age_s, EstimateStatus.TOO_OLD)
         pos, cov = self._predict_pos(self._kf.x, self._kf.P, (t_trk - track.t_ns) / _NS)
         return Estimate(pos, cov, True, age_s)
 
@@ -587,15 +828,20 @@ class Resampler:
         window of the current track. A Rauch-Tung-Striebel pass runs back over ``lag_s`` from
         the filtered state one lag after the query to the step at or before it, then predicts
         to the query time (less than one period). ``age_s`` is the query's distance to that
-        step.
+        step. Invalid too while :attr:`stream_status` is not ``OK``, and for a query not more
+        than one lag after the last sample taken while the stream was degraded.
         """
         track = self._track
-        if track is None or track.samples < self.config.warmup_samples:
-            return self._invalid(math.inf)
+        trouble = self.stream_status
+        if track is None or trouble or track.samples < self.config.warmup_samples:
+            return self._invalid(math.inf, trouble or (EstimateStatus.NO_TRACK if track is None
+                                                       else EstimateStatus.WARMING_UP))
         t_trk = self.clock.to_tracker(t_ctrl_ns)
         win = track.window
+        if t_trk - self._lag_ns <= self._degraded_ns:
+            return self._invalid(math.inf, EstimateStatus.DEGRADED)
         if t_trk + self._lag_ns > win[-1].t_ns or t_trk < win[0].t_ns:
-            return self._invalid(math.inf)
+            return self._invalid(math.inf, EstimateStatus.OUT_OF_WINDOW)
         steps = list(win)
         k = len(steps) - 1
         while steps[k].t_ns > t_trk:

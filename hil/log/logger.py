@@ -49,7 +49,7 @@ TRACKER_SLOT = TRACKER_RAW.dtype
 _TRACKER_PACKER = struct.Struct("<" + struct_format(TRACKER_RAW))
 
 #: Event kinds → foxglove.Log levels (1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL).
-LEVELS = {"fault": 4, "tracker": 3, "stop": 2, "info": 2, "warning": 3}
+LEVELS = {"fault": 4, "tracker": 3, "stop": 2, "info": 2, "warning": 3, "bus": 3}
 
 
 @dataclass
@@ -173,11 +173,12 @@ class SessionLog:
         self._outbox.put(frame("message", {"topic": "/drives/status", "time_ns": int(time_ns)},
                                json.dumps(msg).encode()))
 
-    def event(self, time_ns: int, kind: str, text: str) -> None:
+    def event(self, time_ns: int, kind: str, text: str, topic: str = "/hil/events") -> None:
+        """A foxglove.Log message on ``/hil/events`` (or ``/sim/faults``: what was injected)."""
         sec, nsec = divmod(int(time_ns), 1_000_000_000)
         msg = {"timestamp": {"sec": sec, "nsec": nsec}, "level": LEVELS.get(kind, 2),
                "message": text, "name": kind, "file": "", "line": 0}
-        self._outbox.put(frame("message", {"topic": "/hil/events", "time_ns": int(time_ns)},
+        self._outbox.put(frame("message", {"topic": topic, "time_ns": int(time_ns)},
                                json.dumps(msg).encode()))
 
     def _feed(self) -> None:

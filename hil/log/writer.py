@@ -59,6 +59,7 @@ def channel_specs() -> list[ChannelSpec]:
             (("/hil/cycle", CYCLE), ("/sim/tcp_truth", TCP_TRUTH), ("/hil/trial", TRIAL),
              ("/tracker/raw", TRACKER_RAW))]
     json_topics = [("/hil/events", "foxglove.Log", LOG_SCHEMA),
+                   ("/sim/faults", "foxglove.Log", LOG_SCHEMA),
                    ("/drives/status", "hil.DriveStatus", DRIVE_STATUS_SCHEMA)]
     json_topics += [(topic, "foxglove.PoseInFrame", POSE_SCHEMA) for topic in VIZ_TOPICS]
     return ros2 + [(topic, name, "jsonschema", schema, "json")

@@ -1,0 +1,478 @@
+"""Fault injection: what a rig meets, made reproducible in the virtual cabinet and tracker.
+
+A fault is a kind, a trigger and the kind's parameters. Triggers: ``at_s`` (simulated seconds
+since the cabinet's first SYNC) or ``trial`` and ``lam`` (when the session's reference first
+reaches path position λ in that trial). Random choices (the displacement of an outlier, the
+bytes of a garbage datagram) come from ``seed``.
+
+Where each kind acts (the :class:`FaultInjector` is the cabinet's ``tap``, between the virtual
+devices and their bus or socket; see ``sim_target/cabinet.py``):
+
+| kind          | parameters (default)               | what happens                          |
+|---------------|------------------------------------|---------------------------------------|
+| tpdo_loss     | node, cycles (1)                   | its TPDOs of that many SYNCs are lost |
+| tpdo_late     | node, cycles (1), delay (1)        | they arrive ``delay`` SYNCs late      |
+| node_death    | node                               | silent and deaf for good, power off   |
+| heartbeat_loss| node                               | its heartbeats stop (PDOs go on)      |
+| drive_fault   | node, code (0x2310 over-current)   | the drive faults and sends its EMCY   |
+| sync_loss     | cycles (5)                         | the drives miss SYNC (the arm moves)  |
+| corrupt_frame | node                               | its next TPDO arrives a byte short    |
+| nmt_change    | node, state (pre-operational)      | an NMT command (or reset) reaches it  |
+| beam_break    | duration_s (0.3)                   | samples BEAM_BROKEN, not VALID        |
+| noise_burst   | duration_s (0.3), sigma_m (0.5e-3) | extra noise on positions, still VALID |
+| outliers      | count (5), magnitude_m (3e-3)      | single samples 37 ms apart displaced  |
+| frozen        | duration_s (0.3)                   | the stream repeats one datagram       |
+| clock_jump    | offset_s (0.5)                     | the timestamps jump, for good         |
+| malformed     | count (20)                         | garbage, truncated, bad-CRC datagrams |
+| foreign       | count (20)                         | another sender id's datagrams, 10 mm  |
+| flood         | count (5000)                       | that many extra datagrams at once     |
+| collision     | joint (2), torque_nm (400),        | an external torque on a link          |
+|               | duration_s (0.05)                  |                                       |
+| divergence    |                                    | the physics gets a non-finite torque  |
+
+Nodes are CANopen node ids, joints 1-based. Every fault that happens is an :class:`Injection`
+(kept in ``injected`` and given to every listener), also when a duration ends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import random
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import can
+import numpy as np
+
+from drivers.canopen import cob, nmt
+from drivers.canopen.bus import frame
+from drivers.errors import ConfigError
+from drivers.tracker import codec
+from drivers.tracker.codec import Status
+
+if TYPE_CHECKING:
+    from sim_target.cabinet import VirtualCabinet
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter of a fault kind: its default and the allowed closed range."""
+
+    default: float
+    low: float
+    high: float
+    integer: bool = False
+    unit: str = ""
+
+
+_NODE = Param(0, 1, 127, integer=True)
+_STATES = {"pre-operational": nmt.NmtCommand.ENTER_PRE_OPERATIONAL,
+           "stopped": nmt.NmtCommand.STOP, "reset": nmt.NmtCommand.RESET_NODE}
+
+#: kind → (layer, parameters). ``node`` without a default must be given.
+KINDS: dict[str, tuple[str, dict[str, Param]]] = {
+    "tpdo_loss": ("bus", {"node": _NODE, "cycles": Param(1, 1, 10_000, True)}),
+    "tpdo_late": ("bus", {"node": _NODE, "cycles": Param(1, 1, 10_000, True),
+                          "delay": Param(1, 1, 100, True)}),
+    "node_death": ("bus", {"node": _NODE}),
+    "heartbeat_loss": ("bus", {"node": _NODE}),
+    "drive_fault": ("bus", {"node": _NODE, "code": Param(0x2310, 0x1000, 0xFFFF, True)}),
+    "sync_loss": ("bus", {"cycles": Param(5, 1, 10_000, True)}),
+    "corrupt_frame": ("bus", {"node": _NODE}),
+    "nmt_change": ("bus", {"node": _NODE}),  # and state, a name (see _STATES)
+    "beam_break": ("tracker", {"duration_s": Param(0.3, 1e-3, 600, unit="s")}),
+    "noise_burst": ("tracker", {"duration_s": Param(0.3, 1e-3, 600, unit="s"),
+                                "sigma_m": Param(0.5e-3, 1e-6, 1.0, unit="m")}),
+    "outliers": ("tracker", {"count": Param(5, 1, 10_000, True),
+                             "magnitude_m": Param(3e-3, 1e-5, 10.0, unit="m")}),
+    "frozen": ("tracker", {"duration_s": Param(0.3, 1e-3, 600, unit="s")}),
+    "clock_jump": ("tracker", {"offset_s": Param(0.5, -1e4, 1e4, unit="s")}),
+    "malformed": ("tracker", {"count": Param(20, 1, 100_000, True)}),
+    "foreign": ("tracker", {"count": Param(20, 1, 100_000, True)}),
+    "flood": ("tracker", {"count": Param(5000, 1, 100_000, True)}),
+    "collision": ("plant", {"joint": Param(2, 1, 6, True),
+                            "torque_nm": Param(400, -1e5, 1e5, unit="N·m"),
+                            "duration_s": Param(0.05, 1e-3, 60, unit="s")}),
+    "divergence": ("plant", {}),
+}
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One fault to inject: its kind, trigger (``at_s``, or ``trial`` and ``lam``), values."""
+
+    kind: str
+    at_s: float | None = None
+    trial: int | None = None
+    lam: float | None = None
+    values: Mapping[str, float] = field(default_factory=dict)
+    state: str = "pre-operational"  #: nmt_change only
+
+    def __getitem__(self, name: str) -> float:
+        return self.values.get(name, KINDS[self.kind][1][name].default)
+
+    @property
+    def node(self) -> int:
+        return int(self["node"])
+
+    def describe(self) -> str:
+        when = (f"at {self.at_s:g} s" if self.at_s is not None
+                else f"in trial {self.trial} at λ = {self.lam:g}")
+        args = [f"{k}={_show(k, v)}" for k, v in self.values.items()]
+        if self.kind == "nmt_change":
+            args.append(f"state={self.state}")
+        return f"{self.kind} {when}" + (f" ({', '.join(args)})" if args else "")
+
+
+def _show(name: str, value: float) -> str:
+    return f"0x{int(value):04X}" if name == "code" else f"{value:g}"
+
+
+def parse_fault(raw: Mapping[str, Any], where: str) -> FaultSpec:
+    """A fault from a plan's ``[[fault]]`` table (or the fields of ``--fault``); ConfigError
+    naming ``where``, the key and what is allowed."""
+    kind = raw.get("kind")
+    if kind not in KINDS:
+        raise ConfigError(f"{where}: kind = {kind!r}; allowed: {', '.join(KINDS)}")
+    params = KINDS[kind][1]
+    allowed = {"kind", "at_s", "trial", "lam", *params} | ({"state"} if kind == "nmt_change"
+                                                           else set())
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r} for {kind}; allowed: "
+                          f"{', '.join(sorted(allowed))}")
+    at_s, trial, lam = raw.get("at_s"), raw.get("trial"), raw.get("lam")
+    if (at_s is None) == (trial is None and lam is None):
+        raise ConfigError(f"{where}: give either at_s (simulated s) or trial and lam (the path "
+                          "position), not both")
+    if at_s is not None and not (_number(at_s) and at_s >= 0):
+        raise ConfigError(f"{where}: at_s = {at_s!r}; allowed: a number >= 0 (s)")
+    if at_s is None:
+        if not (isinstance(trial, int) and not isinstance(trial, bool) and trial >= 0):
+            raise ConfigError(f"{where}: trial = {trial!r}; allowed: an integer >= 0")
+        if not (isinstance(lam, int | float) and _number(lam) and 0.0 <= lam < 1.0):
+            raise ConfigError(f"{where}: lam = {lam!r}; allowed: a number in [0, 1)")
+    values: dict[str, float] = {}
+    for name, p in params.items():
+        if name not in raw:
+            if name == "node":
+                raise ConfigError(f"{where}: {kind} needs node (a CANopen node id, 1..127)")
+            continue
+        v = raw[name]
+        ok = _number(v) and p.low <= v <= p.high and (not p.integer or float(v).is_integer())
+        if not ok:
+            kind_text = "an integer" if p.integer else "a number"
+            unit = f" {p.unit}" if p.unit else ""
+            raise ConfigError(f"{where}: {name} = {v!r}; allowed: {kind_text} in "
+                              f"[{_show(name, p.low)}, {_show(name, p.high)}]{unit}")
+        values[name] = float(v)
+    state = raw.get("state", "pre-operational")
+    if state not in _STATES:
+        raise ConfigError(f"{where}: state = {state!r}; allowed: {', '.join(_STATES)}")
+    return FaultSpec(kind, None if at_s is None else float(at_s), trial,
+                     None if lam is None else float(lam), values, state)
+
+
+def parse_fault_arg(text: str) -> FaultSpec:
+    """``--fault KIND@WHEN[,KEY=VALUE...]``: WHEN is ``12.5s`` (simulated s) or ``T:LAM`` (trial
+    T at path position LAM), e.g. ``drive_fault@1:0.5,node=3,code=0x8611``."""
+    where = f"--fault {text!r}"
+    head, *pairs = text.split(",")
+    kind, sep, when = head.partition("@")
+    if not sep:
+        raise ConfigError(f"{where}: give KIND@WHEN, e.g. tpdo_loss@2.5s,node=1 or "
+                          "beam_break@1:0.4,duration_s=0.5")
+    raw: dict[str, Any] = {"kind": kind.strip()}
+    when = when.strip()
+    try:
+        if when.endswith("s"):
+            raw["at_s"] = float(when[:-1])
+        else:
+            trial, _, lam = when.partition(":")
+            raw["trial"], raw["lam"] = int(trial), float(lam)
+    except ValueError:
+        raise ConfigError(f"{where}: WHEN {when!r}; allowed: SECONDS followed by s (12.5s) "
+                          "or TRIAL:LAM (1:0.5)") from None
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ConfigError(f"{where}: {pair!r} is not KEY=VALUE")
+        key, value = key.strip(), value.strip()
+        if key == "state":
+            raw[key] = value
+            continue
+        try:
+            raw[key] = int(value, 0) if value.lower().startswith("0x") else float(value)
+        except ValueError:
+            raise ConfigError(f"{where}: {key} = {value!r} is not a number") from None
+    return parse_fault(raw, where)
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class Injection:
+    """A fault that happened (or ended): the cabinet's SYNC count and simulated time (s)."""
+
+    kind: str
+    sync: int
+    time_s: float
+    text: str
+    ended: bool = False
+
+
+class FaultInjector:
+    """Carries out ``specs`` on a cabinet, as its tap. Runs on the cabinet's serving thread
+    (the embedded cabinet serves on the controller's), so nothing here needs a lock."""
+
+    def __init__(self, specs: Sequence[FaultSpec], cabinet: VirtualCabinet, *,
+                 seed: int = 0) -> None:
+        nodes = {a.node_id for a in cabinet.config.axes}
+        for spec in specs:
+            if "node" in KINDS[spec.kind][1] and spec.node not in nodes:
+                raise ConfigError(f"fault {spec.describe()}: node {spec.node} is not in the "
+                                  f"cabinet (nodes {', '.join(map(str, sorted(nodes)))})")
+            if spec.kind in ("collision", "divergence") and not hasattr(cabinet.plant,
+                                                                         "external_torque"):
+                raise ConfigError(f"fault {spec.kind}: the plant takes no external torque "
+                                  "(a MuJoCo profile does)")
+        self.cabinet = cabinet
+        self.pending = sorted(specs, key=lambda s: (s.at_s is None, s.at_s or 0.0,
+                                                    s.trial or 0, s.lam or 0.0))
+        self.injected: list[Injection] = []
+        self.listeners: list[Callable[[Injection], None]] = []
+        self._rng = random.Random(seed)
+        self._np_rng = np.random.default_rng(seed)
+        self._sync = 0
+        self._time_s = 0.0
+        self._dt = cabinet.config.bus.cycle_time
+        self._lost: dict[int, int] = {}  # node → SYNCs whose TPDOs are still to be lost
+        self._late: dict[int, tuple[int, int]] = {}  # node → (SYNCs left, delay)
+        self._held: list[tuple[int, can.Message]] = []  # (release at SYNC, frame)
+        self._dead: set[int] = set()
+        self._no_heartbeat: set[int] = set()
+        self._truncate: set[int] = set()
+        self._sync_lost = 0
+        self._tracker: dict[str, tuple[float, FaultSpec]] = {}  # kind → (until s, spec)
+        self._outliers: list[float] = []  # times (s) of the outliers still to come
+        self._outlier_m = 0.0
+        self._jump_ns = 0
+        self._extra: list[bytes] = []  # datagrams to add to the next delivery
+        self._frozen: bytes | None = None
+        self._last: bytes | None = None
+        self._collision: tuple[float, int] | None = None  # (until s, joint index)
+        cabinet.tap = self
+
+    # -- triggers -------------------------------------------------------------------------------
+    def progress(self, trial: int, lam: float) -> None:
+        """The session's reference is at path position ``lam`` of ``trial``."""
+        due = [s for s in self.pending if s.trial is not None and (
+            trial > s.trial or (trial == s.trial and lam >= (s.lam or 0.0)))]
+        for spec in due:
+            self.pending.remove(spec)
+            self._start(spec)
+
+    def _note(self, kind: str, text: str, ended: bool = False) -> None:
+        injection = Injection(kind, self._sync, self._time_s, text, ended)
+        self.injected.append(injection)
+        for listener in self.listeners:
+            listener(injection)
+
+    def _start(self, spec: FaultSpec) -> None:
+        self._note(spec.kind, spec.describe())
+        kind, now = spec.kind, self._time_s
+        if kind == "tpdo_loss":
+            self._lost[spec.node] = int(spec["cycles"])
+        elif kind == "tpdo_late":
+            self._late[spec.node] = (int(spec["cycles"]), int(spec["delay"]))
+        elif kind == "node_death":
+            self._dead.add(spec.node)
+        elif kind == "heartbeat_loss":
+            self._no_heartbeat.add(spec.node)
+        elif kind == "drive_fault":
+            code = int(spec["code"])
+            self._drive(spec.node).raise_fault(code, f"injected fault 0x{code:04X}")
+        elif kind == "sync_loss":
+            self._sync_lost = int(spec["cycles"])
+        elif kind == "corrupt_frame":
+            self._truncate.add(spec.node)
+        elif kind == "nmt_change":
+            msg = frame(cob.NMT, nmt.encode_command(_STATES[spec.state], spec.node))
+            self._drive(spec.node).receive(msg, self.cabinet.now_ns())
+        elif kind in ("beam_break", "noise_burst", "frozen"):
+            self._tracker[kind] = (now + spec["duration_s"], spec)
+            self._frozen = self._last if kind == "frozen" else self._frozen
+        elif kind == "outliers":
+            self._outliers += [now + 0.037 * k for k in range(int(spec["count"]))]
+            self._outlier_m = spec["magnitude_m"]
+        elif kind == "clock_jump":
+            self._jump_ns += round(spec["offset_s"] * 1e9)
+        elif kind in ("malformed", "foreign", "flood"):
+            self._extra += self._made(kind, int(spec["count"]))
+        elif kind == "collision":
+            joint = int(spec["joint"]) - 1
+            self._collision = (now + spec["duration_s"], joint)
+            self._plant_torque()[joint] = spec["torque_nm"]
+        elif kind == "divergence":
+            self._plant_torque()[:] = math.nan
+
+    def _drive(self, node: int) -> Any:
+        return next(d for d in self.cabinet.drives if d.node_id == node)
+
+    def _plant_torque(self) -> np.ndarray:
+        torque: np.ndarray = self.cabinet.plant.external_torque  # type: ignore[attr-defined]
+        return torque
+
+    # -- the tap: called by the cabinet ----------------------------------------------------------
+    def on_sync(self, sync: int, now_ns: int) -> bool:
+        """A SYNC is on the bus (before the drives see it); False: the drives miss it."""
+        self._sync, self._time_s = sync, sync * self._dt
+        while self.pending and self.pending[0].at_s is not None and \
+                self.pending[0].at_s <= self._time_s + 1e-12:
+            self._start(self.pending.pop(0))
+        self._end_durations()
+        for node in [n for n, left in self._lost.items() if left <= 0]:
+            del self._lost[node]
+        release = [m for at, m in self._held if at <= sync]
+        self._held = [(at, m) for at, m in self._held if at > sync]
+        for msg in release:
+            self.cabinet.send_raw(msg)
+        for node in list(self._lost):
+            self._lost[node] -= 1  # this SYNC's TPDOs are lost (counted before they are sent)
+        for node, (left, delay) in list(self._late.items()):
+            self._late[node] = (left - 1, delay)
+            if left <= 0:
+                del self._late[node]
+        if self._sync_lost > 0:
+            self._sync_lost -= 1
+            return False
+        return True
+
+    def _end_durations(self) -> None:
+        now = self._time_s
+        for kind, (until, _) in list(self._tracker.items()):
+            if now >= until:
+                del self._tracker[kind]
+                self._note(kind, f"{kind} ended", ended=True)
+                if kind == "frozen":
+                    self._frozen = None
+        if self._collision is not None and now >= self._collision[0]:
+            self._plant_torque()[self._collision[1]] = 0.0
+            self._collision = None
+            self._note("collision", "collision torque removed", ended=True)
+
+    def outgoing(self, msg: can.Message) -> can.Message | None:
+        """A frame a drive sends; None: it is lost (or held to arrive late)."""
+        can_id = msg.arbitration_id
+        node = can_id & 0x7F
+        if node in self._dead or (node in self._no_heartbeat
+                                  and can_id == cob.heartbeat(node)):
+            return None
+        if (can_id & 0x780) + node not in (cob.tpdo(n, node) for n in (1, 2, 3, 4)):
+            return msg
+        if node in self._lost:
+            return None
+        late = self._late.get(node)
+        if late is not None:
+            self._held.append((self._sync + late[1], msg))
+            return None
+        if node in self._truncate:
+            self._truncate.discard(node)
+            return frame(can_id, bytes(msg.data)[:_shorter(len(msg.data), msg.is_fd)],
+                         msg.is_fd)
+        return msg
+
+    def dead(self, node: int) -> bool:
+        """The node has died: it hears nothing, and its power stage is off (brake on)."""
+        return node in self._dead
+
+    def datagrams(self, payloads: list[bytes]) -> list[bytes]:
+        """The tracker's datagrams of this SYNC, as they reach the socket."""
+        now = self._time_s
+        out = []
+        for payload in payloads:
+            self._last = payload
+            if "frozen" in self._tracker and self._frozen is not None:
+                out.append(self._frozen)
+                continue
+            out.append(self._mutate(payload, now))
+        out += self._extra
+        self._extra = []
+        return out
+
+    def _mutate(self, payload: bytes, now: float) -> bytes:
+        broken, noisy = "beam_break" in self._tracker, self._tracker.get("noise_burst")
+        outlier = bool(self._outliers) and self._outliers[0] <= now
+        if not (broken or noisy or outlier or self._jump_ns):
+            return payload
+        d = codec.unpack(payload)
+        samples = []
+        for s in d.samples:
+            position: tuple[float, ...] = s.position
+            status = s.status
+            if broken:
+                position = (0.0, 0.0, 0.0)
+                status = (status & ~Status.VALID) | Status.BEAM_BROKEN
+            elif noisy is not None:
+                sigma = noisy[1]["sigma_m"]
+                position = tuple(float(p + sigma * self._np_rng.standard_normal())
+                                 for p in position)
+            if outlier and not broken:
+                magnitude = self._outlier_m
+                direction = self._np_rng.standard_normal(3)
+                direction /= np.linalg.norm(direction)
+                position = tuple(float(p + magnitude * u) for p, u in zip(position, direction,
+                                                                          strict=True))
+            x, y, z = position
+            samples.append(dataclasses.replace(s, t_ns=s.t_ns + self._jump_ns,
+                                               position=(x, y, z), status=status))
+        if outlier:
+            self._outliers.pop(0)
+        return codec.pack(dataclasses.replace(d, samples=tuple(samples)))
+
+    def _made(self, kind: str, count: int) -> list[bytes]:
+        """``count`` datagrams that the receiver must refuse (or, for a flood, take its time
+        over): built from the last real datagram."""
+        base = self._last
+        if base is None:
+            return [bytes(self._rng.getrandbits(8) for _ in range(64))] * count
+        if kind == "malformed":
+            return malformed(base, count, self._rng)
+        if kind == "flood":
+            return [base] * count  # duplicates of a real datagram
+        d = codec.unpack(base)  # foreign: another sender's, 10 mm off
+        shifted = tuple(dataclasses.replace(s, position=(
+            s.position[0] + 0.01, s.position[1] + 0.01, s.position[2] + 0.01))
+            for s in d.samples)
+        return [codec.pack(dataclasses.replace(d, sender_id=d.sender_id + 1, samples=shifted))
+                ] * count
+
+
+def malformed(base: bytes, count: int, rng: random.Random) -> list[bytes]:
+    """``count`` datagrams made from ``base`` that must not decode: in turn random bytes of its
+    length, its first half, and itself with one byte flipped (a bad CRC)."""
+    out = []
+    for k in range(count):
+        if k % 3 == 0:
+            out.append(bytes(rng.getrandbits(8) for _ in range(len(base))))
+        elif k % 3 == 1:
+            out.append(base[:len(base) // 2])
+        else:
+            flipped = bytearray(base)
+            flipped[len(base) // 2] ^= 0x5A
+            out.append(bytes(flipped))
+    return out
+
+
+_FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def _shorter(length: int, fd: bool) -> int:
+    """The next length below ``length`` that the frame format can carry."""
+    if not fd or length <= 8:
+        return max(0, length - 1)
+    return max(n for n in _FD_LENGTHS if n < length)
