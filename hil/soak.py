@@ -234,14 +234,14 @@ def format_soak(r: SoakReport, growth_bound_mb: float) -> str:
              f"minutes; {r.trials} trials ({r.complete} complete), {len(r.matches)} faults "
              f"injected, {r.recoveries} recoveries" + (f"; STOPPED: {r.stopped}" if r.stopped
                                                        else "")]
-    by_kind: dict[str, list[Match]] = {}
+    by_kind: dict[tuple[str, str], list[Match]] = {}
     for m in r.matches:
-        by_kind.setdefault(m.kind, []).append(m)
-    for kind, ms in sorted(by_kind.items()):
+        by_kind.setdefault((m.kind, m.expect), []).append(m)
+    for (kind, expect), ms in sorted(by_kind.items()):
         got = [m for m in ms if m.reaction is not None]
         worst = max((m.after_s or 0.0 for m in got), default=0.0)
         lines.append(f"  {kind:14s} {len(ms):3d} injected, {len(got):3d} matched by a "
-                     f"'{ms[0].expect}' event (slowest after {1e3 * worst:.0f} ms, bound "
+                     f"'{expect}' event (slowest after {1e3 * worst:.0f} ms, bound "
                      f"{1e3 * ms[0].within_s:.0f} ms)")
     for m in r.unmatched:
         lines.append(f"  UNMATCHED at {m.time_s:.3f} s: {m.text} (expected a '{m.expect}' "

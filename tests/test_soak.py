@@ -28,5 +28,6 @@ def test_a_short_soak_balances_its_books(tmp_path: Path) -> None:
     text = format_soak(report, 64.0)
     assert report.ok(64.0), text
     assert report.recoveries >= 1 and report.stopped is None, text
+    assert report.complete == report.trials - report.recoveries  # the stopped ones are partial
     assert len(report.matches) == report.trials - 2  # one fault in each trial but the ends
     assert report.cycles_logged > 40_000 and report.cycles_missing == 0
