@@ -3,7 +3,8 @@
 Run: ``.venv/bin/python tools/bench_log.py`` (``--seconds S`` per paced run, default 10;
 ``--minutes M`` for the read-back log, default 10; ``--json``). About 2·S + 60 s.
 
-Paced runs (1 kHz, absolute deadlines, ``time.sleep`` to the next deadline, as ``--realtime``):
+Paced runs (1 kHz, absolute deadlines, ``drivers.canopen.pacing.PacedClock`` as ``hil run
+--realtime`` uses it: ``time.sleep`` to 150 µs before the deadline, then a spin):
 each cycle does the same stand-in for the controller's work (a nominal-model ``rnea`` and an
 ILC-sized numpy filter, ~60 µs), then, with logging on, fills one ``/hil/cycle`` record and the
 true pose through ``hil.log.session_log.CycleRecorder`` into a running ``SessionLog``. Both runs
@@ -32,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from drivers.canopen.pacing import PacedClock
 from hil.log.logger import SessionLog
 from hil.log.records import TRIAL
 from hil.log.report import read_report
@@ -58,12 +60,10 @@ def paced(seconds: float, log: SessionLog | None, model: NominalModel) -> dict[s
     rotation = np.eye(3)
     n = round(seconds * 1e9 / PERIOD_NS)
     log_ns, work_ns, late = [], [], 0
-    start = time.perf_counter_ns() + PERIOD_NS
+    clock = PacedClock(PERIOD_NS)  # as hil run --realtime paces: sleep, then spin the last 150 µs
     for k in range(n):
-        deadline = start + k * PERIOD_NS
-        wait = deadline - time.perf_counter_ns()
-        if wait > 0:
-            time.sleep(wait * 1e-9)
+        clock.wait_next()
+        deadline = clock.cycle * PERIOD_NS  # in the clock's time
         t0 = time.perf_counter_ns()
         v = _inputs(k)
         model.rnea(v["q"], v["qd"], v["qd"])  # the controller's stand-in work
@@ -77,7 +77,7 @@ def paced(seconds: float, log: SessionLog | None, model: NominalModel) -> dict[s
         t2 = time.perf_counter_ns()
         log_ns.append(t2 - t1)
         work_ns.append(t2 - t0)
-        if t2 > deadline + PERIOD_NS:
+        if clock.now_ns() > deadline + PERIOD_NS:
             late += 1
     return {"cycles": n, "late": late,
             "log_us": {"median": percentile(log_ns, 50) / 1e3, "p99": percentile(log_ns, 99) / 1e3,

@@ -228,7 +228,7 @@ def _time_view(s: SessionSeries) -> Any:
             if not band.output:
                 ax.axvspan(band.start_s, band.end_s, fill=False, hatch="//", ec="0.65",
                            zorder=0, lw=0)
-        names = {-1: "calibration", -2: "enabling", -3: "stop"}
+        names = {-1: "calibration", -2: "enabling", -3: "stop", -4: "to start"}
         label = (names.get(band.index, "") if band.index < 0
                  else f"trial {band.index}" + ("\nILC off" if not band.output else ""))
         if math.isfinite(band.max_mm):

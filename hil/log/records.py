@@ -71,7 +71,8 @@ class MessageType:
 CYCLE = MessageType("hil/msg/Cycle", "/hil/cycle: one control cycle of a session (SI units).", (
     Field("cycle", "uint64", doc="cycle count since the drives were configured"),
     Field("t", "float64", doc="s, controller clock (also the log time)"),
-    Field("trial", "int32", doc="trial; −1 calibration, −2 drives enabling, −3 quick stop"),
+    Field("trial", "int32",
+          doc="trial; −1 calibration, −2 enabling, −3 quick stop, −4 move to start"),
     Field("path_index", "uint32", doc="l_k = round(λ·N)"),
     Field("lam", "float64", doc="path parameter λ"),
     Field("lam_dot", "float64", doc="λ̇, trials/s"),
