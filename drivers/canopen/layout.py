@@ -37,16 +37,17 @@ def _entries(cabinet: CabinetConfig, axis: AxisConfig, pdo: tuple, rx: bool) -> 
     where = f"axis {axis.name} {'RPDO' if rx else 'TPDO'}"
     out = []
     for key in pdo:
-        info = lookup(od, key, where)
+        info = lookup(od, key, where)  # names the EDS if the object is not in it
+        where_eds = f"{where} (EDS {getattr(od, 'source', '') or cabinet.eds_path(axis)})"
         if not info.pdo_mappable:
-            raise ConfigError(f"{where}: {name_of(key)} is not PDO-mappable in the EDS")
+            raise ConfigError(f"{where_eds}: {name_of(key)} is not PDO-mappable in the EDS")
         if rx and not info.writable:
-            raise ConfigError(f"{where}: {name_of(key)} is read-only; an RPDO can only carry "
+            raise ConfigError(f"{where_eds}: {name_of(key)} is read-only; an RPDO can only carry "
                               "writable objects")
         if not rx and not info.readable:
-            raise ConfigError(f"{where}: {name_of(key)} is not readable")
+            raise ConfigError(f"{where_eds}: {name_of(key)} is not readable")
         if not datatypes.is_fixed_size(info.data_type):
-            raise ConfigError(f"{where}: {name_of(key)} has no fixed size")
+            raise ConfigError(f"{where_eds}: {name_of(key)} has no fixed size")
         out.append(MappedObject(key, info.data_type))
     return out
 
