@@ -241,8 +241,11 @@ class FaultInjector:
                 raise ConfigError(f"fault {spec.kind}: the plant takes no external torque "
                                   "(a MuJoCo profile does)")
         self.cabinet = cabinet
-        self.pending = sorted(specs, key=lambda s: (s.at_s is None, s.at_s or 0.0,
-                                                    s.trial or 0, s.lam or 0.0))
+        # the faults still to come, each list in trigger order (only its head is looked at)
+        self._timed = sorted((s for s in specs if s.at_s is not None),
+                             key=lambda s: s.at_s or 0.0)
+        self._placed = sorted((s for s in specs if s.at_s is None),
+                              key=lambda s: (s.trial or 0, s.lam or 0.0))
         self.injected: list[Injection] = []
         self.listeners: list[Callable[[Injection], None]] = []
         self._rng = random.Random(seed)
@@ -268,13 +271,17 @@ class FaultInjector:
         cabinet.tap = self
 
     # -- triggers -------------------------------------------------------------------------------
+    @property
+    def pending(self) -> list[FaultSpec]:
+        """The faults not injected yet."""
+        return self._timed + self._placed
+
     def progress(self, trial: int, lam: float) -> None:
-        """The session's reference is at path position ``lam`` of ``trial``."""
-        due = [s for s in self.pending if s.trial is not None and (
-            trial > s.trial or (trial == s.trial and lam >= (s.lam or 0.0)))]
-        for spec in due:
-            self.pending.remove(spec)
-            self._start(spec)
+        """The session's reference is at path position ``lam`` of ``trial``: the faults placed
+        at or before it (in a trial that was cut short: at the next one's start) happen."""
+        placed = self._placed
+        while placed and (placed[0].trial or 0, placed[0].lam or 0.0) <= (trial, lam):
+            self._start(placed.pop(0))
 
     def _note(self, kind: str, text: str, ended: bool = False) -> None:
         injection = Injection(kind, self._sync, self._time_s, text, ended)
@@ -305,7 +312,8 @@ class FaultInjector:
             self._drive(spec.node).receive(msg, self.cabinet.now_ns())
         elif kind in ("beam_break", "noise_burst", "frozen"):
             self._tracker[kind] = (now + spec["duration_s"], spec)
-            self._frozen = self._last if kind == "frozen" else self._frozen
+            if kind == "frozen":
+                self._frozen = self._last  # the stream repeats the datagram sent last
         elif kind == "outliers":
             self._outliers += [now + 0.037 * k for k in range(int(spec["count"]))]
             self._outlier_m = spec["magnitude_m"]
@@ -331,9 +339,9 @@ class FaultInjector:
     def on_sync(self, sync: int, now_ns: int) -> bool:
         """A SYNC is on the bus (before the drives see it); False: the drives miss it."""
         self._sync, self._time_s = sync, sync * self._dt
-        while self.pending and self.pending[0].at_s is not None and \
-                self.pending[0].at_s <= self._time_s + 1e-12:
-            self._start(self.pending.pop(0))
+        timed = self._timed
+        while timed and (timed[0].at_s or 0.0) <= self._time_s + 1e-12:
+            self._start(timed.pop(0))
         self._end_durations()
         for node in [n for n, left in self._lost.items() if left <= 0]:
             del self._lost[node]
@@ -372,7 +380,7 @@ class FaultInjector:
         if node in self._dead or (node in self._no_heartbeat
                                   and can_id == cob.heartbeat(node)):
             return None
-        if (can_id & 0x780) + node not in (cob.tpdo(n, node) for n in (1, 2, 3, 4)):
+        if can_id not in (cob.tpdo(n, node) for n in (1, 2, 3, 4)):
             return msg
         if node in self._lost:
             return None
