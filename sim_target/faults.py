@@ -271,11 +271,6 @@ class FaultInjector:
         cabinet.tap = self
 
     # -- triggers -------------------------------------------------------------------------------
-    @property
-    def pending(self) -> list[FaultSpec]:
-        """The faults not injected yet."""
-        return self._timed + self._placed
-
     def progress(self, trial: int, lam: float) -> None:
         """The session's reference is at path position ``lam`` of ``trial``: the faults placed
         at or before it (in a trial that was cut short: at the next one's start) happen."""
