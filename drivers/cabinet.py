@@ -96,6 +96,9 @@ class TimeoutConfig:
     heartbeat_producer: float = 0.1
     heartbeat_consumer: float = 0.35
     transition_cycles: int = 500
+    #: a session stops the robot when a drive's TPDOs are missing this many cycles in a row
+    #: (fewer are bridged with the last values)
+    missing_tpdo_cycles: int = 3
 
 
 @dataclass(frozen=True)

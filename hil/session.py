@@ -78,7 +78,7 @@ from hil.model.urdf import to_urdf
 from hil.nominal import NominalModel
 from hil.path import Path, default_path_file, load_path
 from hil.plan import Plan, load_plan
-from hil.supervisor import Event, SafetyStop, Supervisor
+from hil.supervisor import Event, SafetyStop, Supervisor, SupervisorLimits
 from hil.timing import make_timing
 
 if TYPE_CHECKING:
@@ -258,7 +258,8 @@ def run_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *
         if options.live is not None:
             say(f"live view: ws://{options.live[0]}:{options.live[1]} (open it in Foxglove)")
         _describe(log, exp, cabinet, robot, path, options)
-    run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say, log)
+    run = _Run(exp, trials, model, path, plan, ilc, cabinet.bus.cycle_time, options, say, log,
+               SupervisorLimits(missing_limit=cabinet.timeouts.missing_tpdo_cycles))
     try:
         result = _execute(run, cabinet, plan, options, faults)
     finally:
@@ -403,12 +404,14 @@ class _Run:
 
     def __init__(self, exp: Experiment, trials: tuple[Trial, ...], model: NominalModel, path: Path,
                  plan: Plan, ilc: PathIlc, dt: float, options: SessionOptions,
-                 say: Callable[[str], None], log: SessionLog | None = None) -> None:
+                 say: Callable[[str], None], log: SessionLog | None = None,
+                 limits: SupervisorLimits | None = None) -> None:
         self.exp, self.trials, self.model, self.path, self.plan = exp, trials, model, path, plan
         self.ilc, self.dt, self.options, self.say = ilc, dt, options, say
         robot = model.robot
         self.names = robot.joint_names
-        self.supervisor = Supervisor(robot.lower, robot.upper, dt, say=say)
+        self.supervisor = Supervisor(robot.lower, robot.upper, dt,
+                                     limits=limits or SupervisorLimits(), say=say)
         self.controller = ComputedTorque(model, dt)
         self.offsets = np.zeros(robot.n_joints)
         self.result = SessionResult([])

@@ -272,3 +272,15 @@ def test_a_short_frame_is_one_the_format_can_carry() -> None:
 
 def test_the_shipped_plans_inject_nothing() -> None:
     assert load_experiment("experiment1").faults == ()
+
+
+def test_the_tpdo_loss_a_session_bridges_is_the_cabinet_files(
+        cabinet, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    import dataclasses
+
+    tolerant = dataclasses.replace(cabinet, timeouts=dataclasses.replace(
+        cabinet.timeouts, missing_tpdo_cycles=6))
+    result = run_session(tolerant, SessionOptions(plan(1), faults=(
+        parse_fault_arg("tpdo_loss@0:0.1,node=2,cycles=5"),)), say=lambda _: None)
+    assert result.stopped is None and result.trials[0].complete  # 5 < 6: bridged
+    assert [e.kind for e in result.events] == ["bus"]
