@@ -19,11 +19,9 @@ import numpy as np
 
 from drivers.cabinet import CabinetConfig
 from drivers.errors import HilError
+from drivers.tracker.receiver import DELIVERIES
 from hil.experiment import Calibration, Experiment, Trial
 from hil.session import SessionOptions, SessionResult, run_session
-
-#: receiver counters that count deliveries, not drops
-_NOT_DROPS = ("rx_datagrams", "rx_samples", "rx_resync")
 
 #: what a fault should lead to
 STOP, BRIDGED, PAUSED, DROPPED = "stop", "bridged", "learning paused", "dropped"
@@ -148,7 +146,7 @@ def outcome(case: Case, result: SessionResult, log: Path, table: Path, dt: float
         out.seen = f"{events[0].kind}: {events[0].text}"
         out.cycles = round((events[0].time_s - start.time_s) / dt)
     counters = {k[3:]: v for k, v in result.tracker.items() if k.startswith("rx_")
-                and k not in _NOT_DROPS}
+                and k[3:] not in DELIVERIES}
     out.rx_dropped = sum(counters.values())
     out.kf_rejected = sum(result.tracker.get(f"kf_{k}", 0) for k in (
         "gated", "stale", "clock_rejected", "frozen", "degraded"))
@@ -179,7 +177,7 @@ def _log_check(log: Path, result: SessionResult,
     number of such cycles in trial 0 (learning pauses in them), ``Outcome.next_mm``, what the
     log lost)."""
     from hil.log.records import CYCLE, TCP_TRUTH
-    from hil.log.report import read_log
+    from hil.log.report import missing_cycles, read_log
 
     summary = result.log
     if summary is None:
@@ -190,9 +188,9 @@ def _log_check(log: Path, result: SessionResult,
                                f"{'; ' + summary.error if summary.error else ''}")
     topics = read_log(log, {"/hil/cycle": CYCLE, "/sim/tcp_truth": TCP_TRUTH})[0]
     cycles, truth = topics["/hil/cycle"], topics["/sim/tcp_truth"]
-    steps = np.diff(cycles["cycle"].astype(np.int64))
-    if (steps != 1).any():
-        return None, 0, None, f"log: {int(np.sum(steps[steps > 1] - 1))} cycles missing"
+    missing = missing_cycles(cycles["cycle"])
+    if missing:
+        return None, 0, None, f"log: {missing} cycles missing"
     invalid = (cycles["trial"] == 0) & (cycles["tracker_valid"] == 0)
     after = invalid & (cycles["t"] >= t_fault - 1e-9)
     first = float(cycles["t"][after][0]) if after.any() else None

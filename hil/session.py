@@ -337,20 +337,16 @@ def _ilc_config(exp: Experiment, path: Path, n_joints: int) -> IlcConfig:
         raise ConfigError(f"{exp.source or exp.name}: [ilc]: {exc}") from None
 
 
-_NO_TRUTH = ("a session on the embedded cabinet needs a MuJoCo plant profile ('paper' or "
-             "'rigid'): its true TCP pose is what the figures measure")
-
-
 def _check_plant(cabinet: CabinetConfig, n_joints: int) -> None:
     """The embedded cabinet's plant profile, read and checked before anything starts."""
-    from sim_target.cabinet import PLANTS
+    from sim_target.cabinet import PLANTS, plant_kind
     from sim_target.profile import load_profile
 
-    kinds = sorted({a.plant for a in cabinet.axes})
-    if len(kinds) > 1:
-        raise ConfigError(f"all axes of a cabinet share one plant, got {kinds}")
-    if kinds[0] in PLANTS or load_profile(kinds[0], n_joints).is_ideal:
-        raise ConfigError(f"plant {kinds[0]!r}: {_NO_TRUTH}")
+    kind = plant_kind(cabinet)
+    if kind in PLANTS or load_profile(kind, n_joints).is_ideal:
+        raise ConfigError(f"plant {kind!r}: a session on the embedded cabinet needs a MuJoCo "
+                          "plant profile ('paper' or 'rigid'): its true TCP pose is what the "
+                          "figures measure")
 
 
 def _table_keys(cfg: IlcConfig, path: Path) -> dict[str, Any]:
@@ -365,9 +361,7 @@ def _virtual_tracker_config(seed: int) -> Any:
 
 
 def _truth_of(sim: VirtualCabinet) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
-    plant: MujocoPlant = sim.plant  # type: ignore[assignment]
-    if not hasattr(plant, "tcp_truth"):
-        raise ConfigError(_NO_TRUTH)
+    plant: MujocoPlant = sim.plant  # type: ignore[assignment]  # (_check_plant made sure)
 
     def truth() -> tuple[np.ndarray, np.ndarray]:
         pose = plant.tcp_truth()
@@ -444,7 +438,7 @@ class _Run:
     def _measure(self) -> tuple[np.ndarray, np.ndarray, Estimate]:
         report = self.master.collect()
         self._collected()
-        now = self.master.clock.now_ns()
+        now = self._at[1]
         if self.log is not None:
             self._log_drive_states(now)
         self.supervisor.check_report(report, now * 1e-9)
@@ -530,8 +524,7 @@ class _Run:
 
     def _drops(self) -> dict[str, int]:
         """What the receiver and the resampler dropped so far, by reason."""
-        rx = self.receiver.counters.as_dict()
-        drops = {k: v for k, v in rx.items() if k not in ("datagrams", "samples", "resync")}
+        drops = self.receiver.counters.drops()
         drops["gated"] = self.resampler.counters.gated
         return drops
 

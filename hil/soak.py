@@ -173,15 +173,16 @@ def run_soak(cabinet: CabinetConfig, simulated_s: float, log: Path, *, seed: int
     stops = sum(expected(f.kind, dict(f.values))[0] == "fault" for f in faults)
     result = run_session(cabinet, SessionOptions(plan, seed=seed, log=log, faults=tuple(faults),
                                                  recover=2 * stops), say=watch)
-    _books(report, result, log, cabinet.bus.cycle_time)
+    _books(report, result, log, cabinet.bus.cycle_time, faults)
     return report
 
 
-def _books(report: SoakReport, result: SessionResult, log: Path, dt: float) -> None:
+def _books(report: SoakReport, result: SessionResult, log: Path, dt: float,
+           faults: list[Any]) -> None:
     from mcap.reader import make_reader
 
     from hil.log.records import CYCLE
-    from hil.log.report import read_log
+    from hil.log.report import missing_cycles, read_log
 
     report.simulated_s = result.cycles * dt
     report.wall_s = result.wall_s
@@ -193,40 +194,27 @@ def _books(report: SoakReport, result: SessionResult, log: Path, dt: float) -> N
         report.dropped = result.log.dropped + result.log.tracker_dropped
     cycles = read_log(log, {"/hil/cycle": CYCLE})[0]["/hil/cycle"]["cycle"].astype(np.int64)
     report.cycles_logged = int(cycles.size)
-    steps = np.diff(cycles)
-    report.cycles_missing = int(np.sum(steps[steps > 1] - 1)) + int(np.sum(steps < 1))
-    faults: list[tuple[float, str, str]] = []
+    report.cycles_missing = missing_cycles(cycles)
+    specs = {f.describe(): f for f in faults}  # what /sim/faults says of each
+    logged: list[tuple[float, str, str]] = []
     events: list[tuple[float, str, str]] = []
     with open(log, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(
                 topics=["/sim/faults", "/hil/events"]):
             body = json.loads(message.data)
             row = (message.log_time * 1e-9, body["name"], body["message"])
-            (faults if channel.topic == "/sim/faults" else events).append(row)
-    for t, kind, text in faults:
+            (logged if channel.topic == "/sim/faults" else events).append(row)
+    for t, kind, text in logged:
         if kind == "ended":
             continue
-        values = _values_of(text)
-        expect, within = expected(kind, values)
+        spec = specs.get(text)
+        expect, within = expected(kind, dict(spec.values) if spec is not None else {})
         match = Match(kind, t, text, expect, within)
         for te, ek, etext in events:
             if ek == expect and t - dt / 2 <= te <= t + within + dt / 2:
                 match.reaction, match.after_s = etext, te - t
                 break
         report.matches.append(match)
-
-
-def _values_of(text: str) -> dict[str, float]:
-    """The numeric values of an injection's text (``kind when (k=v, ...)``)."""
-    inside = text[text.find("(") + 1:text.rfind(")")] if "(" in text else ""
-    values = {}
-    for pair in inside.split(", "):
-        key, _, value = pair.partition("=")
-        try:
-            values[key] = float(int(value, 16)) if value.startswith("0x") else float(value)
-        except ValueError:
-            continue
-    return values
 
 
 def format_soak(r: SoakReport, growth_bound_mb: float) -> str:

@@ -52,13 +52,18 @@ def ideal_plant(config: CabinetConfig, *, torque_driven: bool = False) -> IdealP
                       torque_driven=torque_driven)
 
 
-def make_plant(config: CabinetConfig, start: Sequence[float] | None = None) -> Plant:
-    """The cabinet's plant: ``ideal`` / ``inertia`` per axis, or a plant profile (``rigid``,
-    ``paper`` or a profile file) for the robot of ``hil/model/racer7_14.toml``."""
+def plant_kind(config: CabinetConfig) -> str:
+    """The cabinet's plant: ``ideal``, ``inertia`` or a plant profile, one for all axes."""
     kinds = {a.plant for a in config.axes}
     if len(kinds) > 1:
         raise ConfigError(f"all axes of a cabinet share one plant, got {sorted(kinds)}")
-    kind = kinds.pop()
+    return kinds.pop()
+
+
+def make_plant(config: CabinetConfig, start: Sequence[float] | None = None) -> Plant:
+    """The cabinet's plant: ``ideal`` / ``inertia`` per axis, or a plant profile (``rigid``,
+    ``paper`` or a profile file) for the robot of ``hil/model/racer7_14.toml``."""
+    kind = plant_kind(config)
     if kind in PLANTS:
         return ideal_plant(config, torque_driven=kind == "inertia")
     from hil.model.description import load_robot  # the robot description only

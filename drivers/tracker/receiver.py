@@ -93,6 +93,15 @@ class Counters:
         """The counters by name."""
         return asdict(self)
 
+    def drops(self) -> dict[str, int]:
+        """The counters of datagrams not delivered, by reason (all but ``datagrams``,
+        ``samples`` and ``resync``; ``lost`` and ``overflow`` included)."""
+        return {k: v for k, v in asdict(self).items() if k not in DELIVERIES}
+
+
+#: the counters that count what was delivered, not what was dropped
+DELIVERIES = ("datagrams", "samples", "resync")
+
 
 @dataclass(frozen=True)
 class Received:

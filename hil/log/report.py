@@ -57,6 +57,13 @@ def _records(messages: Iterator[bytes], mtype: MessageType, topic: str) -> np.nd
     return np.frombuffer(bytes(body), mtype.dtype)
 
 
+def missing_cycles(cycle: np.ndarray) -> int:
+    """Cycles a log lacks, from its ``/hil/cycle`` records' ``cycle`` field (which counts up
+    by one): the gaps, and one for every record out of order."""
+    steps = np.diff(np.asarray(cycle, dtype=np.int64))
+    return int(np.sum(steps[steps > 1] - 1)) + int(np.sum(steps < 1))
+
+
 def read_log(path: str | Path, topics: Mapping[str, MessageType]
              ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, str]]]:
     """The records of ``topics`` in the session log ``path`` and its metadata.
