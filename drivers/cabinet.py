@@ -40,6 +40,11 @@ CYCLIC_MODES = (Mode.CSP, Mode.CSV, Mode.CST)
 
 @dataclass(frozen=True)
 class BusConfig:
+    """The fieldbus: rates in bit/s, times in s. The bit timing keys (``f_clock`` … ``data_sjw``,
+    all None unless the file gives them) say how a bit is cut into time quanta; ``open_bus``
+    turns them into python-can's ``can.BitTiming`` / ``can.BitTimingFd``
+    (docs/bus-bit-timing.md)."""
+
     interface: str
     channel: str
     bitrate: int = 1_000_000
@@ -50,6 +55,17 @@ class BusConfig:
     rpdo_layout: str = "per-axis"
     filter: bool = False  # master: accept only the cabinet's frames (kernel filters on socketcan)
     options: Mapping[str, Any] = field(default_factory=dict)  # extra python-can kwargs
+    f_clock: int | None = None  # Hz, the CAN controller's clock
+    sample_point: float | None = None  # %, arbitration phase (or classical CAN)
+    data_sample_point: float | None = None  # %, CAN FD data phase
+    brp: int | None = None  # bit rate prescaler: time quanta of 1 / f_clock each
+    tseg1: int | None = None  # time quanta from the sync segment to the sample point
+    tseg2: int | None = None  # time quanta from the sample point to the end of the bit
+    sjw: int | None = None  # synchronisation jump width, time quanta
+    data_brp: int | None = None  # the same four for the CAN FD data phase
+    data_tseg1: int | None = None
+    data_tseg2: int | None = None
+    data_sjw: int | None = None
 
     @property
     def cycle_time_ns(self) -> int:
@@ -81,18 +97,34 @@ class MasterConfig:
 
 
 @dataclass(frozen=True)
+class Identity:
+    """What 0x1018 of an axis' drive must say (None: not checked)."""
+
+    vendor_id: int | None = None
+    product_code: int | None = None
+
+
+@dataclass(frozen=True)
 class AxisConfig:
-    """One drive and its axis. Angles on the link side (rad); torques motor side (N·m)."""
+    """One drive and its axis. Angles on the link side (rad); torques motor side (N·m).
+
+    The drive's units come from its own factor group (``drivers/canopen/units.py``).
+    ``counts_per_rev``, ``gear_ratio``, ``rated_torque`` and ``max_torque`` say what the file
+    expects of it (None: whatever the drive reports): a drive that reports otherwise is refused.
+    With ``write_units`` they are written into the drive instead (0x608F, 0x6091, 0x6076,
+    0x6072), for a drive the master parameterises (the virtual drive)."""
 
     name: str
     node_id: int
     eds: str = BUILTIN_EDS
-    counts_per_rev: int = 1 << 20
-    gear_ratio: float = 100.0
-    rated_torque: float = 1.0  # N·m, motor side (0x6076 in mN·m)
-    max_torque: float = 3.0  # multiple of rated torque (0x6072 in per mille)
+    counts_per_rev: int | None = None  # encoder increments per motor revolution (0x608F)
+    gear_ratio: float | None = None  # motor revolutions per link revolution (0x6091)
+    rated_torque: float | None = None  # N·m, motor side (0x6076 in mN·m)
+    max_torque: float | None = None  # multiple of rated torque (0x6072 in per mille)
+    write_units: bool = False
+    identity: Identity | None = None
     direction: int = 1
-    zero_offset: int = 0  # counts at link angle 0
+    zero_offset: int = 0  # position units at link angle 0
     position_limits: tuple[float, float] = (-math.pi, math.pi)  # rad, link side
     velocity_limit: float = 10.0  # rad/s, link side
     mode: Mode = Mode.CSP
@@ -106,37 +138,22 @@ class AxisConfig:
     #: to the manufacturer object 0x2010 of the virtual drive; None: not written
     servo_gains: tuple[float, float, float] | None = None
     rpdos: tuple[tuple[ObjectKey, ...], ...] = ()
+    #: () : the default TPDOs, statusword, position and (what the drive's EDS has of them)
+    #: velocity and torque actual values (``drivers.canopen.layout.tpdo_contents``)
     tpdos: tuple[tuple[ObjectKey, ...], ...] = ()
-
-    @property
-    def counts_per_rad(self) -> float:
-        """Motor encoder counts per radian of the link (sign of ``direction`` included)."""
-        return self.direction * self.counts_per_rev * self.gear_ratio / (2.0 * math.pi)
-
-    def to_counts(self, angle: float) -> int:
-        """Link angle (rad) -> position in counts (0x607A/0x6064)."""
-        return round(angle * self.counts_per_rad) + self.zero_offset
-
-    def from_counts(self, counts: int) -> float:
-        """Position in counts -> link angle (rad)."""
-        return (counts - self.zero_offset) / self.counts_per_rad
-
-    def torque_to_permille(self, torque: float) -> int:
-        """Link torque (N·m) -> motor torque in per mille of rated torque (0x6071/0x6077)."""
-        return round(1000.0 * torque / (self.gear_ratio * self.rated_torque)) * self.direction
-
-    def permille_to_torque(self, permille: int) -> float:
-        """Per mille of rated motor torque -> link torque (N·m)."""
-        return permille * self.direction * self.gear_ratio * self.rated_torque / 1000.0
 
 
 @dataclass(frozen=True)
 class CabinetConfig:
+    """``robot``: the name of the robot description the cabinet's axes drive (None: not said;
+    the nominal model's feedforward is sent only to a cabinet that names its robot)."""
+
     source: Path | None
     bus: BusConfig
     axes: tuple[AxisConfig, ...]
     timeouts: TimeoutConfig = TimeoutConfig()
     master: MasterConfig = MasterConfig()
+    robot: str | None = None
 
     @property
     def node_ids(self) -> tuple[int, ...]:

@@ -20,6 +20,7 @@ from drivers.cabinet import (
     AxisConfig,
     BusConfig,
     CabinetConfig,
+    Identity,
     MasterConfig,
     TimeoutConfig,
     builtin_eds,
@@ -35,8 +36,6 @@ _RPDO_BY_MODE: dict[Mode, tuple[str, ...]] = {
     Mode.CSV: ("controlword", "target_velocity"),
     Mode.CST: ("controlword", "target_torque"),
 }
-_TPDO_FD = (("statusword", "position_actual", "velocity_actual", "torque_actual"),)
-_TPDO_CLASSIC = (("statusword", "position_actual"), ("velocity_actual", "torque_actual"))
 
 
 
@@ -63,7 +62,11 @@ def load_cabinet(path: str | Path, *, check_bus_load: bool = True) -> CabinetCon
 
 def parse_cabinet(raw: Mapping[str, Any], *, source: Path | None = None) -> CabinetConfig:
     where = str(source) if source else "cabinet"
-    only_keys(raw, {"bus", "defaults", "axis", "timeouts", "master"}, where)
+    only_keys(raw, {"robot", "bus", "defaults", "axis", "timeouts", "master"}, where)
+    robot = raw.get("robot")
+    if robot is not None and (not isinstance(robot, str) or not robot):
+        raise ConfigError(f"{where}: robot must be the name of a robot description, e.g. "
+                          f"'comau-racer-7-14', got {robot!r}")
     bus = _parse_bus(_table(raw, "bus", where), f"{where}: [bus]")
     timeouts = _parse_simple(TimeoutConfig, raw.get("timeouts", {}), f"{where}: [timeouts]")
     master = _parse_simple(MasterConfig, raw.get("master", {}), f"{where}: [master]")
@@ -75,7 +78,7 @@ def parse_cabinet(raw: Mapping[str, Any], *, source: Path | None = None) -> Cabi
     axes = tuple(_parse_axis({**defaults, **a}, bus, f"{where}: axis {i + 1}")
                  for i, a in enumerate(axes_raw))
     _check_unique(axes, master, where)
-    cabinet = CabinetConfig(source, bus, axes, timeouts, master)
+    cabinet = CabinetConfig(source, bus, axes, timeouts, master, robot)
     for axis in axes:
         eds = cabinet.eds_path(axis)
         if not eds.is_file():
@@ -109,10 +112,36 @@ def _number(raw: Mapping[str, Any], key: str, where: str, default: Any, *, low: 
     return value
 
 
+def _optional(raw: Mapping[str, Any], key: str, where: str, **limits: Any) -> Any:
+    """A number the file may leave out (None), checked as :func:`_number` checks it."""
+    return None if key not in raw else _number(raw, key, where, None, **limits)
+
+
+def _identity(raw: Any, where: str) -> Identity | None:
+    """``identity = { vendor_id = 0x..., product_code = 0x... }``: what 0x1018 must say."""
+    if raw is None:
+        return None
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{where}: identity must be a table, e.g. "
+                          "{ vendor_id = 0x0000026C, product_code = 0x11 }")
+    only_keys(raw, {"vendor_id", "product_code"}, f"{where}: identity")
+    values = {k: _number(raw, k, f"{where}: identity", None, low=0, high=0xFFFFFFFF,
+                         integer=True) for k in raw}
+    return Identity(**values)
+
+
 #: python-can keyword arguments that [bus] options may not set: the bus's own keys, and the
 #: ones that would read a python-can configuration file instead of this one.
 _BUS_OWN_OPTIONS = frozenset({"interface", "bustype", "channel", "fd", "bitrate",
                               "data_bitrate", "context", "config_context", "ignore_config"})
+#: [bus] bit timing: a sample point (%) or the prescaler and segments (time quanta) per phase.
+_SEGMENTS = ("brp", "tseg1", "tseg2", "sjw")
+_DATA_SEGMENTS = ("data_brp", "data_tseg1", "data_tseg2", "data_sjw")
+_TIMING_KEYS = ("f_clock", "sample_point", "data_sample_point", *_SEGMENTS, *_DATA_SEGMENTS)
+#: python-can keyword arguments that carry a bit timing past the [bus] timing keys (and past the
+#: check of what the interface can do): pcan's FD keys, slcan's BTR register, ``timing`` itself.
+_TIMING_OPTIONS = frozenset({*_TIMING_KEYS, "timing", "f_clock_mhz", "nom_brp", "nom_tseg1",
+                             "nom_tseg2", "nom_sjw", "btr"})
 
 
 def _parse_bus(raw: Mapping[str, Any], where: str) -> BusConfig:
@@ -145,12 +174,78 @@ def _parse_bus(raw: Mapping[str, Any], where: str) -> BusConfig:
     if taken:  # an option would silently replace what [bus] (or --interface/--channel) says
         raise ConfigError(f"{where}: options.{taken[0]} is not allowed: set it in [bus] itself "
                           f"(options may not set {', '.join(sorted(_BUS_OWN_OPTIONS))})")
+    timed = sorted(set(options) & _TIMING_OPTIONS)
+    if timed:
+        raise ConfigError(f"{where}: options.{timed[0]} is not allowed: the bit timing is set by "
+                          f"[bus] itself ({', '.join(_TIMING_KEYS)}; docs/bus-bit-timing.md)")
     return BusConfig(
         interface=raw["interface"], channel=raw["channel"], bitrate=bitrate, fd=fd,
         data_bitrate=data_bitrate,
         cycle_time=_number(raw, "cycle_time", where, 0.001, low=0, exclusive_low=True, high=1.0),
         load_limit=_number(raw, "load_limit", where, 0.60, low=0, exclusive_low=True, high=1.0),
-        rpdo_layout=layout, filter=filter_, options=dict(options))
+        rpdo_layout=layout, filter=filter_, options=dict(options),
+        **_bus_timing(raw, fd, where))
+
+
+def _bus_timing(raw: Mapping[str, Any], fd: bool, where: str) -> dict[str, Any]:
+    """The [bus] bit timing keys, each checked and then as a set (None: not given): f_clock (Hz)
+    with, per phase, its sample point (%) or all four of its prescaler and segments."""
+    values: dict[str, Any] = {k: None for k in _TIMING_KEYS}
+    for key in (k for k in _TIMING_KEYS if k in raw):
+        if key == "f_clock":
+            values[key] = _number(raw, key, where, None, low=1_000_000, high=1_000_000_000,
+                                  integer=True)
+        elif key.endswith("sample_point"):
+            values[key] = _percent(raw, key, where)
+        else:
+            values[key] = _number(raw, key, where, None, low=1, integer=True)
+    given = [k for k in _TIMING_KEYS if values[k] is not None]
+    if not given:
+        return values
+    data = [k for k in given if k.startswith("data_")]
+    if data and not fd:
+        raise ConfigError(f"{where}: {data[0]} is set but fd = false")
+    if values["f_clock"] is None:
+        raise ConfigError(f"{where}: {given[0]} needs f_clock (Hz, the CAN controller's clock, "
+                          "e.g. 80_000_000)")
+    nominal = _timing_phase(values, "sample_point", _SEGMENTS, where)
+    if fd and _timing_phase(values, "data_sample_point", _DATA_SEGMENTS, where) != nominal:
+        wanted = "data_sample_point" if nominal == "sample point" else ", ".join(_DATA_SEGMENTS)
+        raise ConfigError(f"{where}: the data phase needs {wanted}, as the arbitration phase is "
+                          f"given by its {nominal} (python-can builds a CAN FD timing from both "
+                          "sample points or from all eight segments)")
+    return values
+
+
+def _timing_phase(values: Mapping[str, Any], point: str, segments: tuple[str, ...],
+                  where: str) -> str:
+    """How one phase's timing is given: "sample point" or "segments"; ConfigError if neither,
+    both, or only some of the segments."""
+    set_segments = [k for k in segments if values[k] is not None]
+    if values[point] is not None:
+        if set_segments:
+            raise ConfigError(f"{where}: {point} and {set_segments[0]} are both set: give the "
+                              f"sample point or the segments {', '.join(segments)}, not both")
+        return "sample point"
+    missing = [k for k in segments if values[k] is None]
+    if not missing:
+        return "segments"
+    if set_segments:
+        raise ConfigError(f"{where}: {', '.join(set_segments)} without {', '.join(missing)}: "
+                          "a phase's prescaler and segments go together")
+    raise ConfigError(f"{where}: f_clock needs {point} (%, e.g. 87.5) or {', '.join(segments)} "
+                      "(time quanta)")
+
+
+def _percent(raw: Mapping[str, Any], key: str, where: str) -> float | None:
+    """A sample point in % of the bit, 50 <= value < 100 (None: not given)."""
+    if key not in raw:
+        return None
+    value = float(_number(raw, key, where, None))
+    if not 50.0 <= value < 100.0:
+        raise ConfigError(f"{where}: {key} = {raw[key]} must be in [50, 100) (% of the bit, "
+                          "e.g. 87.5)")
+    return value
 
 
 def _parse_simple(cls: Any, raw: Any, where: str) -> Any:
@@ -192,9 +287,10 @@ def _parse_axis(raw: Mapping[str, Any], bus: BusConfig, where: str) -> AxisConfi
             or float(limits[0]) >= float(limits[1])):
         raise ConfigError(f"{where}: position_limits must be [min, max] in rad, finite, with "
                           f"min < max, got {limits!r}")
-    gear = _number(raw, "gear_ratio", where, 100.0)
-    if gear == 0:
-        raise ConfigError(f"{where}: gear_ratio must not be 0")
+    gear = _optional(raw, "gear_ratio", where, low=0, exclusive_low=True)
+    write_units = raw.get("write_units", False)
+    if not isinstance(write_units, bool):
+        raise ConfigError(f"{where}: write_units must be true or false")
     qso = _number(raw, "quick_stop_option", where, 2, low=0, high=8, integer=True)
     plant = raw.get("plant", "ideal")
     if not isinstance(plant, str):
@@ -215,10 +311,11 @@ def _parse_axis(raw: Mapping[str, Any], bus: BusConfig, where: str) -> AxisConfi
     tpdos = _parse_pdos(raw.get("tpdos"), None, bus, f"{where}: tpdos", rx=False)
     return AxisConfig(
         name=name, node_id=node_id, eds=eds,
-        counts_per_rev=_number(raw, "counts_per_rev", where, 1 << 20, low=1, integer=True),
-        gear_ratio=float(gear),
-        rated_torque=_number(raw, "rated_torque", where, 1.0, low=0, exclusive_low=True),
-        max_torque=_number(raw, "max_torque", where, 3.0, low=0, exclusive_low=True, high=65.535),
+        counts_per_rev=_optional(raw, "counts_per_rev", where, low=1, integer=True),
+        gear_ratio=None if gear is None else float(gear),
+        rated_torque=_optional(raw, "rated_torque", where, low=0, exclusive_low=True),
+        max_torque=_optional(raw, "max_torque", where, low=0, exclusive_low=True, high=65.535),
+        write_units=write_units, identity=_identity(raw.get("identity"), where),
         direction=direction,
         zero_offset=_number(raw, "zero_offset", where, 0, integer=True),
         position_limits=(float(limits[0]), float(limits[1])),
@@ -240,11 +337,10 @@ def _parse_axis(raw: Mapping[str, Any], bus: BusConfig, where: str) -> AxisConfi
 def _parse_pdos(raw: Any, default_rx: tuple[str, ...] | None, bus: BusConfig, where: str, *,
                 rx: bool) -> tuple[tuple[ObjectKey, ...], ...]:
     if raw is None:
-        if rx:
-            assert default_rx is not None
-            raw = [list(default_rx)]
-        else:
-            raw = [list(p) for p in (_TPDO_FD if bus.fd else _TPDO_CLASSIC)]
+        if not rx:
+            return ()  # the default TPDOs: what the drive's EDS has (drivers.canopen.layout)
+        assert default_rx is not None
+        raw = [list(default_rx)]
     if not isinstance(raw, list) or not 1 <= len(raw) <= 4 or not all(
             isinstance(p, list) and p and all(isinstance(o, str) for o in p) for p in raw):
         raise ConfigError(f"{where}: must be a list of 1..4 PDOs, each a non-empty list of object "

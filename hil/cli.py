@@ -15,6 +15,7 @@ from pathlib import Path
 from drivers.cabinet import CabinetConfig
 from drivers.cabinet_file import load_cabinet
 from drivers.errors import BusError, ConfigError, DriveError, HilError
+from hil.confirm import NotConfirmed, confirm
 
 EXIT_FAULT, EXIT_CONFIG, EXIT_BUS = 1, 2, 3
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
@@ -23,6 +24,18 @@ EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 def builtin_cabinet(name: str = "sim") -> Path:
     """Path of a cabinet file shipped with hil-bridge (``hil/cabinets/NAME.toml``)."""
     return Path(str(resources.files("hil") / "cabinets" / f"{name}.toml"))
+
+
+def _external_args(p: argparse.ArgumentParser) -> None:
+    """--external and --tracker-listen of the commands that move the arm under the tracker."""
+    p.add_argument("--external", action="store_true",
+                   help="connect to the cabinet on the cabinet file's bus (a real one, or "
+                        "'hil sim-target') instead of the embedded one, and listen for its "
+                        "tracker; paced on the wall clock, after a confirmation. The cabinet "
+                        "file must say robot = the nominal model's")
+    p.add_argument("--tracker-listen", default="127.0.0.1:0", metavar="HOST:PORT",
+                   help="address the tracker receiver binds to (external; default a free "
+                        "loopback port)")
 
 
 def _cabinet_arg(p: argparse.ArgumentParser) -> None:
@@ -63,15 +76,22 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from drivers.canopen.layout import axis_layouts
 
     cabinet = _load(args)
-    for write in commissioning_writes(cabinet, axis_layouts(cabinet)):
+    commissioning = commissioning_writes(cabinet, axis_layouts(cabinet))
+    for write in commissioning.writes:
         print(write)
+    if commissioning.notes:
+        print("notes (from the drives' EDS files; commissioning reads the drives again):")
+        for note in commissioning.notes:
+            print(f"  {note}")
     return 0
 
 
 def cmd_sim_target(args: argparse.Namespace) -> int:
     from sim_target.cabinet import VirtualCabinet
 
-    cabinet = _load(args)
+    # the drives' own checks only (VirtualCabinet): what a master may do with them (its modes,
+    # its bus budget, its commissioning values) is the master's to refuse, as a real cabinet's
+    cabinet = _load(args, check_bus_load=False)
     if cabinet.bus.interface == "virtual":
         print("note: interface 'virtual' is in-process only; a master in another process will "
               "not see this cabinet (use socketcan or udp_multicast)", file=sys.stderr)
@@ -84,7 +104,9 @@ def cmd_sim_target(args: argparse.Namespace) -> int:
 
         host, port = _address(args.tracker, "--tracker", port_required=True)
         sender = UdpSender((host, port or 0))
-        tracker = VirtualTracker(TrackerConfig(seed=args.tracker_seed))
+        # a real-time stream, as a session's receiver expects: one sample per datagram (the
+        # tracker on its own clock: its offset and drift are estimated from arrivals)
+        tracker = VirtualTracker(TrackerConfig(samples_per_datagram=1, seed=args.tracker_seed))
     with VirtualCabinet(cabinet, clock=args.clock, tracker=tracker,
                         tracker_send=sender.send_all if sender else None) as sim:
         b = cabinet.bus
@@ -114,7 +136,7 @@ def cmd_sim_target(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from drivers.canopen.master import Master
-    from hil.demo import run_demo
+    from hil.demo import demo_motion, run_demo
 
     cabinet = _load(args)
     clock = args.clock or ("realtime" if args.external else "lockstep")
@@ -124,6 +146,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if args.tracker:
             raise ConfigError("--tracker runs the virtual tracker of the embedded cabinet: drop "
                               "it with --external (a real cabinet's tracker streams itself)")
+        confirm("hil demo --external", cabinet, demo_motion(cabinet, args.seconds,
+                                                            args.amplitude),
+                realtime=clock == "realtime", yes=args.yes, interactive=_stdin_is_terminal())
         run_demo(Master(cabinet, lockstep=clock == "lockstep"), **demo)
         return 0
     from hil.embedded import EmbeddedRig
@@ -137,7 +162,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                       realtime=clock == "realtime")
     with rig:
         print(f"virtual cabinet: {len(cabinet.axes)} drives on virtual:"
-              f"{rig.cabinet.bus.channel} (lock-step)")
+              f"{rig.cabinet.bus.channel} ({'lock-step' if clock == 'lockstep' else clock})")
         try:
             run_demo(rig.master, **demo)
         finally:
@@ -154,7 +179,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from hil.embedded import EmbeddedRig
     from hil.experiment import load_experiment
-    from hil.metrics import format_table
+    from hil.metrics import SOURCE_TEXT, Source, format_table
     from hil.rig import ExternalRig, Rig
     from hil.session import run_session
     from hil.session_setup import SessionOptions, prepare_session
@@ -183,22 +208,29 @@ def cmd_run(args: argparse.Namespace) -> int:
     from sim_target.fault_spec import parse_fault_arg
 
     faults = tuple(parse_fault_arg(text) for text in args.fault or ())
+    realtime = _run_clock(args) == "realtime"
     options = SessionOptions(
         experiment, table_in=Path(args.ilc_table) if args.ilc_table else None,
         table_out=Path(args.table_out) if args.table_out else None, trials=args.trials,
         placement=args.placement, log=log, live=live, recover=args.recover)
     session = prepare_session(cabinet, options, say=lambda s: print(s, flush=True))
     bind = (listen[0], listen[1] or 0)
-    rig: Rig = (ExternalRig(session.cabinet, bind, realtime=args.realtime) if args.external
-                else EmbeddedRig.for_session(session, profile=args.profile, faults=faults,
-                                             seed=args.seed, realtime=args.realtime,
-                                             listen=bind))
+    rig: Rig
+    if args.external:  # every check is behind us: ask, then build the master
+        confirm("hil run --external", session.cabinet, session.motion(), realtime=realtime,
+                yes=args.yes, interactive=_stdin_is_terminal())
+        rig = ExternalRig(session.cabinet, bind, realtime=realtime)
+    else:
+        rig = EmbeddedRig.for_session(session, profile=args.profile, faults=faults,
+                                      seed=args.seed, realtime=realtime, listen=bind)
     result = run_session(session, rig)
     if result.trials:
         print(format_table(result.trials))
+        if any(t.source != Source.TRUTH for t in result.trials):
+            print(f"({SOURCE_TEXT[result.trials[0].source]})")
     print(f"{result.cycles} cycles in {result.wall_s:.1f} s wall "
           f"({result.cycles * cabinet.bus.cycle_time / max(result.wall_s, 1e-9):.2f} "
-          f"simulated s per wall s)" + (f", {result.overruns} overruns" if args.realtime else ""))
+          f"simulated s per wall s)" + (f", {result.overruns} overruns" if realtime else ""))
     if result.log is not None:
         cycles = result.log.messages.get("/hil/cycle", 0)
         print(f"session log: {result.log.path} ({cycles} cycle records; dropped: "
@@ -212,6 +244,22 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"hil run: stopped at {at:.3f} s: {result.stopped} ({rest})", file=sys.stderr)
         return EXIT_FAULT
     return EXIT_INTERRUPTED if result.interrupted else 0
+
+
+def _run_clock(args: argparse.Namespace) -> str:
+    """``hil run``'s clock: ``--clock``, ``--realtime`` (the same as ``--clock realtime``), or
+    by default the wall clock for an external cabinet and lock-step for the embedded one."""
+    if args.realtime and args.clock == "lockstep":
+        raise ConfigError("--realtime is --clock realtime: give one of --realtime and --clock "
+                          "lockstep")
+    if args.realtime:
+        return "realtime"
+    return str(args.clock or ("realtime" if args.external else "lockstep"))
+
+
+def _stdin_is_terminal() -> bool:
+    """Whether a confirmation can be asked for on stdin."""
+    return sys.stdin is not None and sys.stdin.isatty()
 
 
 def _log_file(given: str | None, plan: str) -> Path:
@@ -272,6 +320,28 @@ def cmd_scan(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from drivers.canopen.bus import open_bus
+    from drivers.canopen.doctor import doctor, format_doctor
+
+    cabinet = _load(args, check_bus_load=False)
+    bus = open_bus(cabinet.bus)
+    try:
+        reports = doctor(cabinet, bus, timeout=args.timeout)
+    finally:
+        bus.shutdown()
+    print(f"doctor of {cabinet.source} on {cabinet.bus.interface}:{cabinet.bus.channel} "
+          "(read over SDO; nothing written):")
+    print(format_doctor(reports))
+    unread = [r.axis.name for r in reports if r.error is not None]
+    refused = [r.axis.name for r in reports if r.refused]
+    if unread:
+        print(f"not read: axes {', '.join(unread)}")
+    if refused:
+        print(f"not ready: the commissioning of axes {', '.join(refused)} is refused (above)")
+    return EXIT_FAULT if unread or refused else 0
+
+
 def _address(text: str, what: str, *, port_required: bool) -> tuple[str, int | None]:
     host, sep, port = text.rpartition(":")
     if not sep:
@@ -309,6 +379,58 @@ def cmd_tracker_listen(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tracker_register(args: argparse.Namespace) -> int:
+    from hil.embedded import EmbeddedRig
+    from hil.registration import RegistrationError
+    from hil.rig import ExternalRig, Rig
+    from hil.tracker_register import (
+        RegisterOptions,
+        prepare_registration,
+        report_lines,
+        run_registration,
+    )
+
+    cabinet = _load(args)
+    listen = _address(args.tracker_listen, "--tracker-listen", port_required=True)
+    if args.external and args.profile:
+        raise ConfigError("--profile is the plant of the embedded cabinet: drop it with "
+                          "--external")
+    if args.max_residual_um is not None and not args.max_residual_um > 0:
+        raise ConfigError(f"--max-residual-um {args.max_residual_um:g}: must be > 0 (µm)")
+    options = RegisterOptions(
+        poses_file=Path(args.poses) if args.poses else None, out=Path(args.out),
+        max_residual=None if args.max_residual_um is None else args.max_residual_um * 1e-6)
+
+    def say(text: str) -> None:
+        print(text, flush=True)
+
+    realtime = _run_clock(args) == "realtime"
+    try:
+        prepared = prepare_registration(cabinet, options, say=say)
+        bind = (listen[0], listen[1] or 0)
+        rig: Rig
+        if args.external:  # every check is behind us: ask, then build the master
+            confirm("hil tracker register --external", prepared.cabinet, prepared.motion(),
+                    realtime=realtime, yes=args.yes, interactive=_stdin_is_terminal())
+            rig = ExternalRig(prepared.cabinet, bind, realtime=realtime)
+        else:
+            say("hil tracker register on the embedded cabinet:")
+            for line in prepared.motion():
+                say(f"  {line}")
+            rig = EmbeddedRig.for_registration(prepared, profile=args.profile, seed=args.seed,
+                                               realtime=realtime, listen=bind)
+        say(f"pose set: {len(prepared.poses)} poses ({prepared.source}), condition number "
+            f"{prepared.condition:.2f}")
+        result = run_registration(prepared, rig)
+    except RegistrationError as exc:
+        print(f"hil tracker register: refused: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    for line in report_lines(result, prepared.robot.joint_names):
+        print(line)
+    print(f"registration written: {options.out}")
+    return 0
+
+
 def _parse_nodes(text: str) -> list[int]:
     nodes: set[int] = set()
     try:
@@ -337,18 +459,27 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Bring up a cabinet (reset, identify, commission over SDO), "
                        "enable all drives through the CiA 402 state machine, move each axis by "
                        "AMPLITUDE rad and back in its mode (CSP/CSV/CST), disable. Embedded by "
-                       "default: the virtual cabinet runs in this process, lock-step.")
+                       "default: the virtual cabinet runs in this process, lock-step. With "
+                       "--external the demo says what it will move (cabinet, nodes, motion) and "
+                       "asks before anything is sent; --yes answers for scripts.")
     _cabinet_arg(p)
     p.add_argument("--seconds", type=float, default=2.0, help="motion time, s (default 2)")
     p.add_argument("--amplitude", type=float, default=0.1, help="motion per axis, rad (0.1)")
     p.add_argument("--external", action="store_true",
                    help="connect to a running cabinet (e.g. 'hil sim-target' or a real one) on "
-                        "the cabinet file's bus instead of embedding one")
+                        "the cabinet file's bus instead of embedding one; paced on the wall "
+                        "clock, after a confirmation")
     p.add_argument("--clock", choices=("lockstep", "realtime"),
-                   help="'realtime' paces SYNC on the wall clock (default with --external: "
-                        "what real drives and 'hil sim-target --clock wall' expect); "
-                        "'lockstep' runs in virtual time as fast as possible (default "
-                        "embedded; with --external only against 'hil sim-target --clock sync')")
+                   help="'realtime' paces SYNC on the wall clock (always the default with "
+                        "--external: what real drives and 'hil sim-target --clock wall' "
+                        "expect); 'lockstep' runs in virtual time as fast as possible (default "
+                        "embedded; with --external only on request, against 'hil sim-target "
+                        "--clock sync': the master refuses it against drives that do not "
+                        "declare themselves SYNC-clocked virtual drives)")
+    p.add_argument("--yes", "-y", action="store_true",
+                   help="confirm the motion of an external cabinet beforehand (scripts; "
+                        "without it and without a terminal to ask on, the demo refuses, exit "
+                        "status 2); the embedded cabinet is never asked about")
     p.add_argument("--tracker", metavar="HOST:PORT",
                    help="embedded cabinet: also run the virtual laser tracker on the plant's "
                         "true TCP, sending wire format v1 to HOST:PORT (loopback only)")
@@ -364,13 +495,18 @@ def build_parser() -> argparse.ArgumentParser:
                        "off in trial 5) on the embedded virtual cabinet (paper plant, virtual "
                        "tracker on loopback, lock-step), after the static joint-offset "
                        "calibration; prints progress per trial and the per-trial table "
-                       "(Table II columns) measured on the plant's true TCP.",
+                       "(Table II columns) measured on the plant's true TCP. A session first "
+                       "moves the arm to the path's start (a joint move at most 0.25 rad/s; none "
+                       "if it is there). With --external it says what it will move (cabinet, "
+                       "nodes, the move to the start, the calibration, the trials and their "
+                       "speeds) and asks before anything is sent; --yes answers for scripts.",
                        epilog="Examples: 'hil run --log learned.mcap' then 'hil run --plan "
                        "experiment2 --ilc-table learned.mcap' (the paper's Experiment 2, on the "
                        "last table of that session; --table-out FILE.npz / --ilc-table FILE.npz "
                        "work the same with a table file). A real cabinet: 'hil run "
                        "--external --cabinet rig.toml --tracker-listen 0.0.0.0:5555' (the bus "
-                       "budget is checked first). 'hil report FILE.mcap' reads a log back. "
+                       "budget and the cabinet's robot are checked first, then you are asked). "
+                       "'hil report FILE.mcap' reads a log back. "
                        "Ctrl-C ramps λ̇ down and stops the drives; a second Ctrl-C quick-stops. "
                        "Exit status: 0 done, 1 stopped by the supervisor or a fault (the reason "
                        "is printed), 2 bad configuration, 3 bus error, 130 interrupted.")
@@ -389,15 +525,20 @@ def build_parser() -> argparse.ArgumentParser:
                    "match the path, N and the joints")
     p.add_argument("--table-out", metavar="FILE", help="write the learned table here after "
                    "every learning trial (atomically)")
-    p.add_argument("--external", action="store_true",
-                   help="connect to the cabinet on the cabinet file's bus (a real one, or "
-                        "'hil sim-target') instead of the embedded one, and listen for a tracker")
-    p.add_argument("--tracker-listen", default="127.0.0.1:0", metavar="HOST:PORT",
-                   help="address the tracker receiver binds to (external sessions; default a "
-                        "free loopback port)")
+    _external_args(p)
+    p.add_argument("--clock", choices=("lockstep", "realtime"),
+                   help="'realtime' paces SYNC on the wall clock with absolute deadlines and "
+                        "counts overruns (always the default with --external); 'lockstep' runs "
+                        "in virtual time as fast as the CPU allows (default embedded; with "
+                        "--external only on request, against 'hil sim-target --clock sync': the "
+                        "master refuses it against drives that do not declare themselves "
+                        "SYNC-clocked virtual drives)")
     p.add_argument("--realtime", action="store_true",
-                   help="pace SYNC on the wall clock with absolute deadlines and count "
-                        "overruns (default: lock-step, as fast as the CPU allows)")
+                   help="the same as --clock realtime")
+    p.add_argument("--yes", "-y", action="store_true",
+                   help="confirm the motion of an external cabinet beforehand (scripts; "
+                        "without it and without a terminal to ask on, the session refuses, "
+                        "exit status 2); the embedded cabinet is never asked about")
     p.add_argument("--log", metavar="FILE", help="session log (MCAP; open it in Foxglove or "
                    "read it with the mcap reader); default sessions/PLAN-DATE-TIME.mcap")
     p.add_argument("--no-log", action="store_true", help="write no session log")
@@ -416,10 +557,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "keys in sim_target/fault_spec.py. E.g. 'drive_fault@1:0.5,node=3,"
                         "code=0x8611' or 'beam_break@1:0.3,duration_s=0.5'")
     p.add_argument("--recover", type=int, default=0, metavar="N",
-                   help="after a stop by the supervisor (a fault, a lost node, a following "
-                        "error): recommission and re-enable the drives, move back to the "
-                        "path's start and go on with the next trial, up to N times (default 0: "
-                        "a stop ends the session). Ctrl-C is never recovered from")
+                   help="after a stop by the supervisor (a fault, a following error): "
+                        "recommission and re-enable the drives, move back to the path's start "
+                        "and go on with the next trial, up to N times (default 0: a stop ends "
+                        "the session). Only after a confirmed quick stop (every drive took it, "
+                        "every joint at rest): a node that cannot confirm it (a dead one) is "
+                        "never reset, and the session ends. Ctrl-C is never recovered from")
     p.add_argument("--placement", choices=("controller", "drive"), default="controller",
                    help="where the cascade (4)-(9) is closed: 'controller' (drives in CST, "
                         "Fig. 2 of the paper; default) or 'drive' (drives in CSP with velocity "
@@ -499,6 +642,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="time to listen for heartbeats, s (0.5)")
     p.set_defaults(func=cmd_scan)
 
+    p = sub.add_parser("doctor", help="the bring-up report of a cabinet's drives (read-only)",
+                       description="Read each drive of the cabinet over SDO and print: its "
+                       "identity (0x1018) and modes (0x6502), set against its EDS and the "
+                       "cabinet file; its units from its factor group, and where they come "
+                       "from; its PDO mappings as it holds them now; its heartbeat, guarding "
+                       "and SYNC set-up; its error register and error history (0x1003); and "
+                       "the commissioning 'hil run' would do for it, with every object it "
+                       "would skip and why. No NMT command, no SDO download, no PDO: safe on "
+                       "a live cabinet. Exit status 1 if a drive could not be read or its "
+                       "commissioning would be refused, 2 if the cabinet file is refused.")
+    _cabinet_arg(p)
+    p.add_argument("--timeout", type=float, default=0.5, help="SDO answer timeout, s (0.5)")
+    p.set_defaults(func=cmd_doctor)
+
     tracker = sub.add_parser("tracker", help="laser tracker tools").add_subparsers(
         dest="tracker_command", required=True, metavar="COMMAND")
     p = tracker.add_parser("listen", help="show a live tracker stream's rate, latency, drops "
@@ -514,6 +671,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sender-id", type=int, default=None, help="accept only this sender id")
     p.add_argument("--seconds", type=float, default=10.0, help="how long to listen (10 s)")
     p.set_defaults(func=cmd_tracker_listen)
+
+    p = tracker.add_parser("register", help="register the tracker to the robot's base: move "
+                           "through poses, average the tracker at rest, solve, write the file",
+                           description="Move the arm slowly through a set of joint poses (the "
+                           "session's joint move, at most 0.25 rad/s per joint), wait at each "
+                           "until every joint is at rest, average the tracker's raw samples "
+                           "there, then quick-stop and disable the arm and solve, by least "
+                           "squares on the nominal kinematics, for the tracker ← base transform "
+                           "and the reflector's offset from the TCP. Prints the residual per "
+                           "pose (µm), their RMS and max, the condition number and the 1-σ of "
+                           "each parameter, and writes the registration file (date, the "
+                           "tracker's sender id, the poses). Embedded by default (the virtual "
+                           "tracker where the plant profile's [tracker] table puts it); with "
+                           "--external it says what it will move and asks before anything is "
+                           "sent; --yes answers for scripts.",
+                           epilog="A pose file (--poses): unit = \"deg\" (or \"rad\") and "
+                           "poses = [[j1, j2, j3, j4, j5, j6], ...], visited in that order. "
+                           "Refusals (a pose the tracker did not see, too few poses, a badly "
+                           "conditioned set, a residual over --max-residual-um, an arm not at "
+                           "rest) name the pose and the number. Exit status: 0 written, 1 a "
+                           "fault or a stop, 2 a refusal or bad configuration, 3 bus error. "
+                           "Design notes: docs/tracker-registration.md.")
+    _cabinet_arg(p)
+    p.add_argument("--poses", metavar="FILE", help="joint poses (TOML, see below); default "
+                   "the built-in set of 12 (hil.registration.default_poses)")
+    p.add_argument("--out", "-o", default="registration.toml", metavar="FILE",
+                   help="the registration file to write (default registration.toml)")
+    p.add_argument("--max-residual-um", type=float, metavar="UM",
+                   help="refuse when a pose's residual exceeds UM µm (default: no bound)")
+    _external_args(p)
+    p.add_argument("--profile", help="plant profile of the embedded cabinet (its [tracker] "
+                   "table places the virtual tracker): paper, rigid, or a profile file")
+    p.add_argument("--seed", type=int, default=1, help="seed of the virtual tracker (default 1)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"),
+                   help="as for 'hil run': realtime is the default with --external, lockstep "
+                        "embedded")
+    p.add_argument("--realtime", action="store_true", help="the same as --clock realtime")
+    p.add_argument("--yes", "-y", action="store_true",
+                   help="confirm the motion of an external cabinet beforehand (scripts); the "
+                        "embedded cabinet is never asked about")
+    p.set_defaults(func=cmd_tracker_register)
     return parser
 
 
@@ -525,6 +723,9 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
+    except NotConfirmed as exc:
+        print(f"hil: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     except ConfigError as exc:
         print(f"hil: configuration error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.canopen.master import CycleReport, Master
-from drivers.tracker.codec import Status
+from drivers.tracker.codec import Sample, Status
 from drivers.tracker.resampler import Estimate, Measurement, Resampler
 from hil.control import ComputedTorque
 from hil.cycle_record import CycleRecord, Phase, TcpPose
@@ -68,6 +68,9 @@ class ControlCycle:
         #: the report of the cycle collected by :meth:`measure` whose commands are not sent yet
         self.current: CycleReport | None = None
         self._states: dict[int, object] = {}  # node id → last logged CiA 402 state
+        #: when a list: every raw tracker sample :meth:`read_tracker` reads is also appended
+        #: to it, with its datagram's sender id (``hil tracker register`` averages them)
+        self.samples: list[tuple[int, Sample]] | None = None
 
     # -- in --------------------------------------------------------------------------------------
     def measure(self) -> Measured:
@@ -89,9 +92,11 @@ class ControlCycle:
 
     def read_tracker(self, now: int) -> None:
         """What the tracker sent since the last cycle, into the resampler (and the log)."""
-        log = self.log
+        log, sink = self.log, self.samples
         for received in self.rig.tracker.read_datagrams(0.0):
             datagram = received.datagram
+            if sink is not None:
+                sink.extend((datagram.sender_id, s) for s in datagram.samples)
             for s in datagram.samples:
                 valid = bool(Status(s.status) & Status.VALID)
                 self.resampler.ingest(Measurement(s.t_ns, np.asarray(s.position),

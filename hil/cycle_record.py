@@ -16,7 +16,8 @@ class Phase(IntEnum):
     CALIBRATION = -1  #: the static joint-offset calibration before trial 0
     ENABLING = -2  #: the drives are brought to OPERATION ENABLED, each axis held where it is
     QUICK_STOP = -3  #: the drives brake on their own after a stop; nothing is commanded
-    RECOVERY = -4  #: after a recovery: the move back to the path's start
+    #: a joint move to the path's start: before the calibration, and after a recovery
+    TO_START = -4
 
 
 class TcpPose(NamedTuple):

@@ -3,8 +3,11 @@
 Each axis follows q(t) = q0 + A sin²(π t / T) (rest to rest, smooth; then 0.3 s at rest to
 settle), in its own mode: CSP sends
 the position, CSV the velocity with a proportional correction, CST a torque from a PD law on the
-link inertia of the cabinet file. The demo prints its bring-up steps, progress, and a summary;
-it raises the drive's error (with node, state and EMCY meaning) if anything faults.
+link inertia of the cabinet file. With the robot's six axes and a mapped torque offset, and
+only when the cabinet says its robot is the nominal model's, the model's gravity goes out as
+feedforward. The demo prints its bring-up steps, progress, and a summary; it raises the drive's
+error (with node, state and EMCY meaning) if anything faults. :func:`demo_motion` says what it
+will move, for the confirmation of an external cabinet.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from drivers.cabinet import CabinetConfig
 from drivers.canopen.cia402 import Mode
 from drivers.canopen.master import Master
 from drivers.canopen.objects import TORQUE_OFFSET
@@ -54,6 +58,8 @@ def run_demo(master: Master, *, seconds: float = 2.0, amplitude: float = 0.1,
         feedforward = gravity_feedforward(master)
         if feedforward is not None:
             say("gravity feedforward: nominal model of hil/model/racer7_14.toml into 0x60B2")
+        else:
+            say(f"gravity feedforward: off: {feedforward_off(cabinet)}")
         cycles = master.enable_all(
             reset_faults=reset_faults,
             each_cycle=None if feedforward is None else lambda _: feedforward())
@@ -66,12 +72,45 @@ def run_demo(master: Master, *, seconds: float = 2.0, amplitude: float = 0.1,
         master.shutdown()
 
 
+def demo_motion(cabinet: CabinetConfig, seconds: float, amplitude: float) -> list[str]:
+    """What :func:`run_demo` moves on ``cabinet``, in words (the confirmation's lines)."""
+    modes = {a.mode.name for a in cabinet.axes}
+    mode = (f"in {modes.pop()}" if len(modes) == 1 else
+            "in its mode (" + ", ".join(f"{a.name} {a.mode.name}" for a in cabinet.axes) + ")")
+    peak = math.pi * amplitude / seconds
+    off = feedforward_off(cabinet)
+    return [f"motion: every axis from where it stands by ±{amplitude:g} rad and back (+, or − "
+            f"where + would pass its upper limit) {mode} over {seconds:g} s, peak "
+            f"{peak:.3f} rad/s, then {SETTLE_S:g} s held",
+            "gravity feedforward: " + ("the nominal model into 0x60B2" if off is None
+                                       else f"off: {off}")]
+
+
+def feedforward_off(cabinet: CabinetConfig) -> str | None:
+    """Why the demo sends ``cabinet`` no gravity feedforward (None: it does): no mapped
+    ``torque_offset``, not six axes, or a cabinet that does not say its robot is the nominal
+    model's (a model's torques on another arm are a disturbance, not a feedforward)."""
+    if not any(TORQUE_OFFSET in pdo for a in cabinet.axes for pdo in a.rpdos):
+        return "the cabinet maps no torque_offset (0x60B2)"
+    if len(cabinet.axes) != 6:
+        return f"the nominal model has 6 axes, the cabinet {len(cabinet.axes)}"
+    # only here: a demo on fewer axes does not load the description
+    from hil.model.description import load_robot
+
+    name = load_robot().name
+    if cabinet.robot is None:
+        return (f"the cabinet file does not say its robot (robot = {name!r} if its axes drive "
+                "the model's)")
+    if cabinet.robot != name:
+        return f"the cabinet's robot {cabinet.robot!r} is not the model's {name!r}"
+    return None
+
+
 def gravity_feedforward(master: Master) -> Callable[..., None] | None:
-    """A per-cycle torque offset from the nominal robot model, if the cabinet maps
-    ``torque_offset`` and has the robot's six axes: gravity, and the nominal friction (6) of
-    the desired velocity when one is given (rad/s, link side)."""
-    assert master.exchange is not None
-    if TORQUE_OFFSET not in master.exchange.outputs or len(master.axes) != 6:
+    """A per-cycle torque offset from the nominal robot model, unless :func:`feedforward_off`
+    says why not: gravity, and the nominal friction (6) of the desired velocity when one is
+    given (rad/s, link side)."""
+    if feedforward_off(master.cabinet) is not None:
         return None
     # only here: the nominal model (numpy, pinocchio) costs a demo on two axes 0.4 s to import,
     # many times that in the emulated vcan guest

@@ -27,10 +27,11 @@ from hil.experiment import Experiment
 from hil.rig import MAX_DATAGRAMS_PER_CYCLE, Rig, RigNote
 from hil.session import SessionResult, run_session
 from hil.session_setup import PreparedSession, SessionOptions, prepare_session
-from sim_target.cabinet import PLANTS, VirtualCabinet, plant_kind
+from hil.tracker_register import PreparedRegistration
+from sim_target.cabinet import PLANTS, VirtualCabinet, plant_kind, tracker_placement
 from sim_target.fault_spec import FaultSpec, parse_fault
 from sim_target.faults import FaultInjector, Injection
-from sim_target.profile import load_profile, profile_path
+from sim_target.profile import PlantProfile, load_profile, profile_path
 from sim_target.served_bus import ServedBus
 from sim_target.tracker import TrackerConfig, UdpSender, VirtualTracker
 
@@ -55,6 +56,23 @@ def session_tracker(seed: int) -> TrackerConfig:
     """The virtual tracker of an embedded session: time-synchronised with the controller (as a
     tracker triggered by it, or synchronised by PTP), one sample per datagram."""
     return TrackerConfig(samples_per_datagram=1, clock_offset_s=0.0, clock_drift=0.0, seed=seed)
+
+
+def cell_tracker(cabinet: CabinetConfig, seed: int) -> TrackerConfig:
+    """The virtual tracker of ``cabinet``'s cell: the session's (:func:`session_tracker`),
+    placed where the cabinet's plant profile puts it and its reflector (``[tracker]``)."""
+    return replace(session_tracker(seed), placement=tracker_placement(cabinet))
+
+
+def robot_profile(cabinet: CabinetConfig, n_joints: int, what: str, why: str) -> PlantProfile:
+    """The cabinet's plant profile, refused (ConfigError saying ``what`` needs it and ``why``)
+    unless it is a MuJoCo robot."""
+    kind = plant_kind(cabinet)
+    profile = None if kind in PLANTS else load_profile(kind, n_joints)
+    if profile is None or profile.is_ideal:
+        raise ConfigError(f"plant {kind!r}: {what} needs a MuJoCo plant profile ('paper' or "
+                          f"'rigid'): {why}")
+    return profile
 
 
 def embedded_master(cabinet: CabinetConfig, sim: VirtualCabinet, *, lockstep: bool) -> Master:
@@ -124,12 +142,31 @@ class EmbeddedRig(Rig):
         plant's true TCP pose: a plant without a robot is refused."""
         cabinet = with_plant(session.cabinet, profile)
         kind = plant_kind(cabinet)
-        if kind in PLANTS or load_profile(kind, session.robot.n_joints).is_ideal:
-            raise ConfigError(f"plant {kind!r}: a session on the embedded cabinet needs a "
-                              "MuJoCo plant profile ('paper' or 'rigid'): its true TCP pose is "
-                              "what the figures measure")
+        if not robot_profile(cabinet, session.robot.n_joints, "a session on the embedded "
+                             "cabinet", "its true TCP pose is what the figures measure"
+                             ).tracker.is_identity:
+            raise ConfigError(f"plant profile {kind!r}: its [tracker] places the virtual "
+                              "tracker away from the base or the reflector off the TCP, and a "
+                              "session does not apply a registration yet ('hil tracker "
+                              "register' measures one): drop the [tracker] table for a session")
         faults = plan_faults(session.options.experiment) + tuple(faults)
         return cls(cabinet, start=list(session.start), tracker=session_tracker(seed),
+                   listen=listen, faults=faults, seed=seed, realtime=realtime)
+
+    @classmethod
+    def for_registration(cls, prepared: PreparedRegistration, *, profile: str | None = None,
+                         faults: Sequence[FaultSpec] = (), seed: int = 1,
+                         realtime: bool = False,
+                         listen: tuple[str, int] = LOOPBACK) -> EmbeddedRig:
+        """The rig of ``hil tracker register`` on the embedded cabinet: the plant ``profile``
+        (None: the cabinet file's) with its arm at rest at the robot's home (so that the first
+        pose, too, is reached by a move and held still before it is measured), the virtual
+        tracker where the profile's ``[tracker]`` places it (``seed`` seeds its noise), with
+        ``faults`` (timed ones: ``beam_break@12.5s``)."""
+        cabinet = with_plant(prepared.cabinet, profile)
+        robot_profile(cabinet, prepared.robot.n_joints, "a registration on the embedded "
+                      "cabinet", "the virtual tracker measures its arm")
+        return cls(cabinet, start=list(prepared.robot.home), tracker=cell_tracker(cabinet, seed),
                    listen=listen, faults=faults, seed=seed, realtime=realtime)
 
     # -- lifecycle ------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Protocol
 
 import numpy as np
@@ -29,9 +30,25 @@ def orientation_errors(r_ref: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.linalg.norm(euler_zyx(r_e), axis=1)
 
 
+class Source(IntEnum):
+    """What a trial's figures are measured on (the ``source`` field of ``/hil/trial``)."""
+
+    NOT_SAID = 0  #: a log from before the field
+    TRUTH = 1  #: the plant's true TCP pose (a simulated rig)
+    TRACKER = 2  #: the tracker's position estimate and the encoders' orientation (a real rig)
+
+
+#: How a table says where its figures come from.
+SOURCE_TEXT = {Source.TRUTH: "figures on the plant's true TCP",
+               Source.TRACKER: "figures from the tracker (position) and the motor encoders "
+                               "(orientation): this rig has no ground truth",
+               Source.NOT_SAID: "figures on the true TCP where the session was simulated"}
+
+
 @dataclass
 class TrialResult:
-    """One trial's figures (errors stored per cycle: position m, orientation rad)."""
+    """One trial's figures (errors stored per cycle: position m, orientation rad), and what
+    they are measured on."""
 
     index: int
     speed: float
@@ -40,6 +57,7 @@ class TrialResult:
     position: np.ndarray = field(default_factory=lambda: np.zeros(0))
     orientation: np.ndarray = field(default_factory=lambda: np.zeros(0))
     complete: bool = True
+    source: Source = Source.TRUTH
 
     @property
     def max_mm(self) -> float:

@@ -1,9 +1,10 @@
-"""A learning session on a rig: bring-up, calibration, the trials of its plan, the stop.
+"""A learning session on a rig: bring-up, the move to the start, calibration, trials, the stop.
 
 :func:`run_session` drives the rig it is handed (``hil/rig.py``) through the phases of a
-session prepared by ``hil.session_setup.prepare_session``: enabling, the calibration of Sec. V,
-the trials (``hil/trials.py``), quick stops and recoveries (``hil/recovery.py``). The session
-never knows whether its rig is simulated.
+session prepared by ``hil.session_setup.prepare_session``: enabling, the joint move to the
+path's start (``hil/motion.py``; none if the arm is there), the calibration of Sec. V, the
+trials (``hil/trials.py``), quick stops and recoveries (``hil/recovery.py``). The session never
+knows whether its rig is simulated.
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ from hil.log.logger import LogSummary, SessionLog
 from hil.log.session_log import describe_session
 from hil.metrics import TrialResult
 from hil.model.urdf import to_urdf
+from hil.motion import move_to_start
 from hil.path import default_path_file
-from hil.recovery import Recoveries, Recovery
+from hil.recovery import Recoveries, Recovery, RecoveryRefused
 from hil.rig import Rig, RigNote
 from hil.session_setup import PreparedSession
 from hil.supervisor import Event, SafetyStop, Supervisor, SupervisorLimits
@@ -138,6 +140,7 @@ class _Session:
                          f"{s.path.name!r} ({s.reference.intervals} intervals), drives enabled "
                          f"in {master.axes[0].mode.name} (cascade closed in the "
                          f"{s.options.placement})")
+                move_to_start(self.cycle, self._start(), self.say, interrupt)
                 self._calibrate()
                 first = 0
                 while True:
@@ -153,6 +156,8 @@ class _Session:
                                                          self._start)
                     finally:
                         result.interrupted |= trials.interrupted
+        except RecoveryRefused as exc:  # its quick stop is done, and was not confirmed
+            result.stopped, result.stopped_s = str(exc), exc.stopped_s
         except SafetyStop as exc:
             result.stopped = str(exc)
             result.stopped_s = master.clock.now_ns() * 1e-9
@@ -172,7 +177,8 @@ class _Session:
         return result
 
     def _start(self) -> np.ndarray:
-        """Where a recovery moves back to: the path's start with the calibration offsets."""
+        """Where the arm moves to before the calibration and after a recovery: the path's start
+        with the calibration offsets (none yet before it), rad ``(n,)``."""
         return self.session.start + self.offsets
 
     def _enabling(self, report: CycleReport) -> None:

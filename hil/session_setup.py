@@ -1,9 +1,9 @@
 """What a session is before it runs: its options, and the session checked and ready.
 
-:func:`prepare_session` checks everything a session needs (the trial plan, the path and its
-joint reference, the ILC and the table it starts from, the placement's bus budget) before
-anything starts; the :class:`PreparedSession` it returns is run once on a rig built for its
-cabinet (``hil.session.run_session``).
+:func:`prepare_session` checks everything a session needs (the cabinet's robot, the trial plan,
+the path and its joint reference, the ILC and the table it starts from, the placement's bus
+budget) before anything starts; the :class:`PreparedSession` it returns is run once on a rig
+built for its cabinet (``hil.session.run_session``).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from hil.cycle import PLACEMENTS
 from hil.experiment import Experiment, Trial, load_experiment
 from hil.ilc import IlcConfig, PathIlc
 from hil.model.description import RobotDescription, load_robot
+from hil.motion import BOUND
 from hil.nominal import NominalModel
 from hil.path import Path, load_path
 from hil.reference import JointReference, load_reference
@@ -86,6 +87,42 @@ class PreparedSession:
         """The joint angles (rad) at the path's start, ``(n,)``."""
         return self.reference.q_of(0.0)
 
+    def motion(self) -> list[str]:
+        """What the session moves, in words, before anything is known of the arm: the move to
+        the path's start, the calibration and the trials with their speeds (the confirmation
+        of an external cabinet)."""
+        exp, trials, path = self.options.experiment, self.trials, self.path
+        mode = "CST, the cascade closed in the controller" if self.options.placement == \
+            "controller" else "CSP, the cascade closed in the drives"
+        lines = [f"drives in {mode}", f"1. to the path's start: {BOUND}"]
+        cal = exp.calibration
+        if cal.enabled:
+            lines.append(f"2. the calibration at λ = {cal.lam:g}: held at rest, "
+                         f"{cal.iterations + 1} holds of {cal.settle_s + cal.average_s:g} s, "
+                         "the main axes offset by what the tracker sees")
+        groups: list[list[int]] = []
+        for k, t in enumerate(trials):
+            if groups and trials[groups[-1][0]].speed == t.speed:
+                groups[-1].append(k)
+            else:
+                groups.append([k])
+        speeds = ", ".join(
+            (f"trial {g[0]}" if len(g) == 1 else f"trials {g[0]}-{g[-1]}")
+            + f" at λ̇ = {trials[g[0]].speed:g} trials/s (a lap in {1 / trials[g[0]].speed:.3g} s)"
+            for g in groups)
+        fastest = max(t.speed for t in trials)
+        lam = np.linspace(0.0, 1.0, 2001)
+        tcp = float(np.linalg.norm(path.derivative(lam), axis=1).max()) * fastest
+        joints = self.reference.max_speed_factor() * fastest
+        j = int(np.argmax(joints))
+        off = [str(k) for k, t in enumerate(trials) if not t.output]
+        lines.append(f"{3 if cal.enabled else 2}. {len(trials)} trials back to back on path "
+                     f"{path.name!r} ({path.length():.2f} m a lap): {speeds}; at "
+                     f"{fastest:g} trials/s the TCP up to {tcp:.3f} m/s, the joints up to "
+                     f"{joints[j]:.3f} rad/s ({self.cabinet.axes[j].name})"
+                     + (f"; the ILC output off in trial {', '.join(off)}" if off else ""))
+        return lines
+
 
 def placed_cabinet(cabinet: CabinetConfig, placement: str) -> CabinetConfig:
     """The cabinet for a placement: every axis in CST with RPDO1 carrying target torques
@@ -103,6 +140,18 @@ def placed_cabinet(cabinet: CabinetConfig, placement: str) -> CabinetConfig:
                                        for a in cabinet.axes))
 
 
+def check_robot(cabinet: CabinetConfig, robot: RobotDescription) -> None:
+    """Refuse a cabinet that does not say it drives ``robot``: a session's whole control law
+    (reference, cascade, feedforward, the ILC's mapping) is that robot's nominal model."""
+    if cabinet.robot == robot.name:
+        return
+    said = ("does not say which robot its axes drive" if cabinet.robot is None
+            else f"says robot = {cabinet.robot!r}")
+    raise ConfigError(f"{cabinet.source or 'cabinet'}: robot: the cabinet {said}, and a "
+                      f"session's control law is the nominal model of {robot.name!r}: set "
+                      f"robot = {robot.name!r} only if the axes drive that robot")
+
+
 def prepare_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *,
                     say: Callable[[str], None] = print) -> PreparedSession:
     """Check the session of ``options`` on ``cabinet``: ConfigError before anything starts."""
@@ -113,6 +162,7 @@ def prepare_session(cabinet: CabinetConfig, options: SessionOptions | None = Non
         raise ConfigError(f"{exp.source or exp.name}: [calibration] lam other than 0 needs a "
                           "move to the point: only the start point (lam = 0) is supported")
     robot = load_robot()
+    check_robot(cabinet, robot)
     model = NominalModel(robot)
     try:
         path = load_path(None if exp.path == "default" else exp.path)

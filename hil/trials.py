@@ -14,11 +14,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.tracker.resampler import EstimateStatus
-from hil.cycle import ControlCycle, master_dt
+from hil.cycle import ControlCycle, Measured, master_dt
 from hil.interrupt import Interrupt
 from hil.joint_error import joint_error
 from hil.log.session_log import trial_record
-from hil.metrics import TrialResult, orientation_errors, progress_line
+from hil.metrics import Source, TrialResult, orientation_errors, progress_line
+from hil.nominal import NominalModel
 from hil.path import Path
 from hil.session_setup import PreparedSession
 from hil.supervisor import SafetyStop
@@ -37,14 +38,31 @@ DROPS_EVERY = 100
 
 @dataclass
 class TrialTrace:
-    """The true pose of each cycle of a trial, with the reference λ it is compared with."""
+    """The pose of each cycle of a trial, with the reference λ it is compared with: the true
+    pose where the rig knows it, else the tracker's position (cycles with a valid estimate)
+    with the encoders' orientation (the paper's: FK of the measured joints, (17))."""
 
     lams: list[float] = field(default_factory=list)
     positions: list[np.ndarray] = field(default_factory=list)
     rotations: list[np.ndarray] = field(default_factory=list)
+    source: Source = Source.TRUTH
+
+    def add(self, lam: float, m: Measured, model: NominalModel) -> None:
+        """The pose of the cycle measured in ``m`` (none: no truth and no valid estimate)."""
+        if m.truth is not None:
+            position, rotation = m.truth.position, m.truth.rotation
+        else:
+            if m.x is None:
+                return
+            position, rotation = m.x, np.asarray(model.fk(m.q)[1])
+            self.source = Source.TRACKER
+        self.lams.append(lam)
+        self.positions.append(position)
+        self.rotations.append(rotation)
 
     def figures(self, result: TrialResult, path: Path) -> TrialResult:
         """``result`` with its position (m) and orientation (rad) errors per cycle."""
+        result.source = self.source
         if self.lams:
             lam, x, r = (np.asarray(self.lams), np.asarray(self.positions),
                          np.asarray(self.rotations))
@@ -104,10 +122,7 @@ class TrialSequencer:
             q_r, qd_r, qdd_r = self.reference.reference(sample.lam, sample.lam_d,
                                                         sample.lam_dd)
             q_ref = q_r + self.offsets
-            if m.truth is not None:  # the pose of this cycle against this cycle's reference
-                self.trace.lams.append(sample.lam)
-                self.trace.positions.append(m.truth.position)
-                self.trace.rotations.append(m.truth.rotation)
+            self.trace.add(sample.lam, m, model)  # this cycle's pose against its reference
             estimate = m.estimate
             assert estimate is not None
             now_s = m.time_ns * 1e-9  # the session's clock, as every other event

@@ -15,12 +15,14 @@ import can
 from drivers.cabinet import AxisConfig, CabinetConfig
 from drivers.canopen import cob
 from drivers.canopen.bus import open_bus
-from drivers.canopen.eds import load_dictionary
+from drivers.canopen.eds import Dictionary, load_dictionary
 from drivers.errors import ConfigError, PlantDivergedError
 from sim_target.drive import VirtualDrive
+from sim_target.factory import factory_for, machine_gear, served_dictionary, where
 from sim_target.plant import AxisCommand, AxisState, IdealPlant, Plant, RobotPlant
 from sim_target.tap import Tap
 from sim_target.tracker import VirtualTracker
+from sim_target.tracker_placement import TrackerPlacement
 
 log = logging.getLogger(__name__)
 
@@ -30,11 +32,25 @@ PLANTS = ("ideal", "inertia")  # without a robot; any other name is a plant prof
 EMCY_PLANT = 0x6100
 
 
+def dictionaries(config: CabinetConfig) -> list[Dictionary]:
+    """The EDS of every axis' drive (as loaded: shared, not to be changed)."""
+    return [load_dictionary(config.eds_path(a), a.node_id) for a in config.axes]
+
+
+def machine_gears(config: CabinetConfig) -> list[float]:
+    """Each axis' gear ratio (motor per link revolutions): the cabinet file's, else its
+    drive's 0x6091 default; ConfigError naming the axis if neither gives one."""
+    return [machine_gear(config, a, d) for a, d in zip(config.axes, dictionaries(config),
+                                                        strict=True)]
+
+
 def ideal_plant(config: CabinetConfig) -> IdealPlant:
     """The ``ideal`` plant (torque driven for ``inertia``): link inertia and speed limit
     reflected to the motor side."""
-    return IdealPlant([a.inertia / a.gear_ratio**2 for a in config.axes],
-                      [a.velocity_limit * abs(a.gear_ratio) for a in config.axes],
+    gears = machine_gears(config)
+    return IdealPlant([a.inertia / g**2 for a, g in zip(config.axes, gears, strict=True)],
+                      [a.velocity_limit * abs(g) for a, g in zip(config.axes, gears,
+                                                                 strict=True)],
                       torque_driven=plant_kind(config) == "inertia")
 
 
@@ -62,8 +78,21 @@ def make_robot(config: CabinetConfig, start: Sequence[float] | None = None) -> R
     if profile.is_ideal:
         return None
     return MujocoPlant(robot, profile, directions=[a.direction for a in config.axes],
-                       gear_ratios=[a.gear_ratio for a in config.axes],
+                       gear_ratios=machine_gears(config),
                        cycle_time=config.bus.cycle_time, start=start)
+
+
+def tracker_placement(config: CabinetConfig) -> TrackerPlacement:
+    """Where the cabinet's plant profile puts the virtual tracker and its reflector (its
+    ``[tracker]`` table); the default placement for a plant without a robot or a profile
+    without the table."""
+    kind = plant_kind(config)
+    if kind in PLANTS:
+        return TrackerPlacement()
+    from hil.model.description import load_robot  # the robot description only
+    from sim_target.profile import load_profile
+
+    return load_profile(kind, load_robot().n_joints).tracker
 
 
 def make_plant(config: CabinetConfig, start: Sequence[float] | None = None) -> Plant:
@@ -73,9 +102,19 @@ def make_plant(config: CabinetConfig, start: Sequence[float] | None = None) -> P
     return robot if robot is not None else ideal_plant(config)
 
 
-def motor_angle(axis: AxisConfig, link_angle: float) -> float:
-    """Motor angle (rad) of a link angle (rad), as the drive's encoder counts it."""
-    return (axis.to_counts(link_angle) - axis.zero_offset) / axis.counts_per_rev * 2.0 * math.pi
+def motor_angle(axis: AxisConfig, link_angle: float, gear_ratio: float,
+                position_per_rad: float | None = None) -> float:
+    """Motor angle (rad) of a link angle (rad) through ``gear_ratio`` and the axis' direction,
+    as the drive's encoder counts it: in the cabinet file's counts_per_rev increments per motor
+    revolution, else in the drive's own position units (``position_per_rad`` per motor
+    radian; None: not quantised)."""
+    if axis.counts_per_rev is not None:
+        counts_per_rad = axis.direction * axis.counts_per_rev * gear_ratio / (2.0 * math.pi)
+        return round(link_angle * counts_per_rad) / axis.counts_per_rev * 2.0 * math.pi
+    motor = axis.direction * gear_ratio * link_angle
+    if position_per_rad is None:
+        return motor
+    return round(motor * position_per_rad) / position_per_rad
 
 
 class VirtualCabinet:
@@ -86,12 +125,18 @@ class VirtualCabinet:
 
     ``clock``: the drives' supervision clock (heartbeats, heartbeat consumer, SYNC watchdog),
     ``"sync"`` (virtual time, SYNC count x cycle period: it stands still while no SYNC flows)
-    or ``"wall"`` (the monotonic clock, as a real cabinet; a powered drive faults when SYNC
-    stops for ``sync_timeout_cycles``); see docs/cabinet-clocks.md.
+    or ``"wall"`` (the monotonic clock, as a real cabinet; a powered drive whose 0x1006 is
+    not 0 faults when SYNC stops for ``sync_timeout_cycles`` periods of 0x1006); see
+    docs/cabinet-clocks.md. Every drive says which in its object 0x5FF0 (1: "sync").
+
+    Each axis' drive serves the EDS the cabinet file names (the virtual drive's own or any
+    vendor's) and powers on set up for the file's machine (its factor group); see
+    docs/virtual-drive-any-vendor-eds.md. ConfigError naming the axis if a drive cannot work.
 
     ``tracker``: the virtual laser tracker (it needs a robot), fed the true TCP after every
-    plant step (sim time: the SYNC count), its due datagrams handed to ``tracker_send`` (e.g.
-    ``UdpSender.send_all``).
+    plant step, its due datagrams handed to ``tracker_send`` (e.g. ``UdpSender.send_all``).
+    Its time is the drives' clock: the SYNC count on ``"sync"``; on ``"wall"`` the time each
+    SYNC arrived, so that a late SYNC does not show as a tracker clock that lags the wall.
     """
 
     def __init__(self, config: CabinetConfig, bus: can.BusABC | None = None, *,
@@ -111,8 +156,15 @@ class VirtualCabinet:
         self.plant: Plant = plant
         if self.plant.n_axes != len(config.axes):
             raise ConfigError(f"plant has {self.plant.n_axes} axes, cabinet {len(config.axes)}")
-        self.drives = [VirtualDrive(a.node_id, load_dictionary(config.eds_path(a), a.node_id),
-                                    self._send, fd=config.bus.fd) for a in config.axes]
+        robot = self._robot
+        self.drives = []
+        for i, (axis, eds) in enumerate(zip(config.axes, dictionaries(config), strict=True)):
+            served = served_dictionary(eds)
+            peak = None if robot is None else float(robot.peak_torque[i])
+            factory = factory_for(config, axis, served, clock=clock, peak_torque=peak)
+            self.drives.append(VirtualDrive(axis.node_id, served, self._send, fd=config.bus.fd,
+                                            factory=factory, where=where(config, axis)))
+        self._gears = machine_gears(config)
         self._sync_timeout_cycles = sync_timeout_cycles
         self._start_positions = start_positions
         self._stop = threading.Event()
@@ -166,13 +218,14 @@ class VirtualCabinet:
         for i, drive in enumerate(self.drives):
             if self._start_positions is not None and isinstance(self.plant, IdealPlant):
                 axis = self.config.axes[i]
-                self.plant.set_position(i, motor_angle(axis, self._start_positions[i]))
+                self.plant.set_position(i, motor_angle(axis, self._start_positions[i],
+                                                       self._gears[i],
+                                                       drive.units.position_per_rad))
             drive.torque_driven = self.plant.torque_driven
             drive.power_on(self.now_ns())
             drive.set_actual(self.plant.state(i))
             if self.clock == "wall":
-                drive.sync_timeout_ns = round(
-                    self._sync_timeout_cycles * self.config.bus.cycle_time * 1e9)
+                drive.sync_timeout_cycles = self._sync_timeout_cycles
         if threaded:
             self._thread = threading.Thread(target=self._run, name="virtual-cabinet",
                                             daemon=True)
@@ -226,7 +279,15 @@ class VirtualCabinet:
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
-                self._serve(self.bus.recv(self._recv_timeout()))
+                msg = self.bus.recv(self._recv_timeout())
+                if self.clock == "wall":
+                    # what queued while this process was not running (descheduled, or a burst)
+                    # is handled first, in order, and the timers are checked after it: a real
+                    # drive has handled those frames as they came, SYNCs included
+                    while msg is not None and not self._stop.is_set():
+                        self._serve(msg, tick=False)
+                        msg = self.bus.recv(0.0)
+                self._serve(msg)
         except Exception as exc:  # keep the reason for the owner; the cabinet stops serving
             self.error = exc
             log.exception("virtual cabinet stopped")
@@ -245,13 +306,15 @@ class VirtualCabinet:
             self.error = exc
             log.exception("virtual cabinet stopped")
 
-    def _serve(self, msg: can.Message | None) -> None:
-        """Pending injections, then the frame (if any), then every drive's timers (at the time
-        after the frame: a SYNC advances the virtual clock)."""
+    def _serve(self, msg: can.Message | None, *, tick: bool = True) -> None:
+        """Pending injections, then the frame (if any), then (``tick``) every drive's timers
+        (at the time after the frame: a SYNC advances the virtual clock)."""
         while not self._injections.empty():
             self._injections.get()(self)
         if msg is not None:
             self.handle(msg, self.now_ns())
+        if not tick:
+            return
         now = self.now_ns()
         for drive in self.drives:
             drive.tick(now)
@@ -306,9 +369,13 @@ class VirtualCabinet:
                 drive.end_step(state(i), dt)  # the drive copies the values
         robot = self._robot
         if self.tracker is not None and robot is not None and self.plant_error is None:
-            sim_ns = self.syncs * period_ns
-            self.tracker.observe(sim_ns, robot.tcp_truth().position)
-            due = self.tracker.due(sim_ns)
+            # The stepped state stands for the end of the step. On the wall clock that is a
+            # SYNC's arrival plus a period, the tracker sampling the arm on its own free-running
+            # grid as a real one does, whenever the SYNCs come; on the sync clock, the SYNC count.
+            sim_ns = self.syncs * period_ns if self.clock == "sync" else now_ns + period_ns
+            truth = robot.tcp_truth()
+            self.tracker.observe_pose(sim_ns, truth.position, truth.rotation)
+            due = self.tracker.due(sim_ns if self.clock == "sync" else now_ns)
             if tap is not None:
                 due = tap.datagrams(due)
             if due and self._tracker_send is not None:

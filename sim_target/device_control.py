@@ -42,8 +42,6 @@ _CSP, _CSV, _CST = Mode.CSP, Mode.CSV, Mode.CST
 _ENABLED, _FAULT = State.OPERATION_ENABLED, State.FAULT
 _STOPPING = frozenset({State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE})
 
-_MODES = {int(m): m for m in Mode}
-
 
 class DeviceControl:
     """The CiA 402 side of one drive over its ``store``; ``actual`` is the motor's state as
@@ -152,12 +150,14 @@ class DeviceControl:
         if state in _STOPPING:
             return self._stopping_command(p)
         self._stop_velocity, self._hold = None, None
-        mode = _mode(p.mode)
+        mode = p.run_mode
+        if mode is None:  # a mode the drive does not run (0: none yet): its brake holds it
+            return AxisCommand(_CSP, False, a.position, 0.0, 0.0)
         if not cia402.follows_setpoint(state):
             return AxisCommand(mode, False, a.position, 0.0, 0.0)
-        cpr, rated = p.counts_per_rad, p.rated_torque
+        cpr, vpr, rated = p.position_per_rad, p.velocity_per_rad_s, p.rated_torque
         store = self._values
-        vel_offset = _get(store, VELOCITY_OFFSET) / cpr
+        vel_offset = _get(store, VELOCITY_OFFSET) / vpr
         torque_offset = _get(store, TORQUE_OFFSET) * rated / 1000.0
         if mode == _CSP:
             target = min(max(self._store.get_int(TARGET_POSITION), p.position_min),
@@ -166,14 +166,14 @@ class DeviceControl:
             return AxisCommand(mode, True, target / cpr, vel_offset, torque_offset)
         if mode == _CSV:
             return AxisCommand(mode, True, a.position,
-                               _get(store, TARGET_VELOCITY) / cpr + vel_offset, torque_offset)
+                               _get(store, TARGET_VELOCITY) / vpr + vel_offset, torque_offset)
         torque = (_get(store, TARGET_TORQUE) * rated / 1000.0) + torque_offset
         limit = p.torque_limit
         return AxisCommand(mode, True, a.position, 0.0, max(-limit, min(limit, torque)))
 
     def _stopping_command(self, p: Parameters) -> AxisCommand:
         """Quick stop / fault reaction: ramp the velocity to zero at 0x6085, then hold."""
-        decel = self._store.get_int((0x6085, 0)) / p.counts_per_rad
+        decel = p.quick_stop_deceleration
         dt = p.cycle_time
         if self._hold is not None:
             return AxisCommand(Mode.CSP, True, self._hold, 0.0, 0.0)
@@ -188,13 +188,13 @@ class DeviceControl:
 
     # -- what the drive reports -----------------------------------------------------------------
     def sample(self, p: Parameters) -> None:
-        """The actual values into the store in wire units (position counts, velocity counts/s,
-        torque per mille of 0x6076), with the statusword and the mode display."""
-        cpr = p.counts_per_rad
+        """The actual values into the store in wire units (the drive's position and velocity
+        units, torque per mille of the rated torque), with the statusword and the mode
+        display."""
         a = self._actual
         values = self._values
-        values[POSITION_ACTUAL] = _i32(round(a.position * cpr))
-        values[VELOCITY_ACTUAL] = _i32(round(a.velocity * cpr))
+        values[POSITION_ACTUAL] = _i32(round(a.position * p.position_per_rad))
+        values[VELOCITY_ACTUAL] = _i32(round(a.velocity * p.velocity_per_rad_s))
         values[TORQUE_ACTUAL] = _i16(round(a.torque / p.rated_torque * 1000.0))
         values[STATUSWORD] = self.statusword(p)
         values[MODES_OF_OPERATION_DISPLAY] = p.mode
@@ -212,12 +212,6 @@ class DeviceControl:
         if self.following_error:
             bits |= _SW_FOLLOWING_ERROR
         return cia402.encode_state(state, bits)
-
-
-def _mode(value: int) -> Mode:
-    """``Mode(value)`` (ValueError for a value that is no mode), without an enum call."""
-    mode = _MODES.get(value)
-    return mode if mode is not None else Mode(value)
 
 
 def _get(store: Mapping[ObjectKey, object], key: ObjectKey) -> int:

@@ -5,6 +5,7 @@ time."""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -15,11 +16,29 @@ from drivers.canopen.bus import frame
 from drivers.canopen.cia402 import State
 from drivers.canopen.eds import Dictionary
 from drivers.canopen.nmt import NmtCommand, NmtState
-from drivers.canopen.objects import CONTROLWORD, ObjectKey
+from drivers.canopen.objects import (
+    CONTROLWORD,
+    ERROR_CODE,
+    FOLLOWING_ERROR_ACTUAL,
+    MODES_OF_OPERATION,
+    MODES_OF_OPERATION_DISPLAY,
+    POSITION_ACTUAL,
+    STATUSWORD,
+    TARGET_POSITION,
+    TARGET_TORQUE,
+    TARGET_VELOCITY,
+    TORQUE_ACTUAL,
+    TORQUE_OFFSET,
+    VELOCITY_ACTUAL,
+    VELOCITY_OFFSET,
+    ObjectKey,
+)
+from drivers.canopen.units import MotorUnits
 from sim_target.device_control import DeviceControl
 from sim_target.drive_frame import DriveFrame
-from sim_target.drive_parameters import ParameterCache, check_write
-from sim_target.emcy_producer import EMCY_COMMUNICATION, EmcyProducer
+from sim_target.drive_parameters import ParameterCache, Parameters
+from sim_target.emcy_producer import EMCY_COMMUNICATION, ERROR_REGISTER, EmcyProducer
+from sim_target.factory import Factory, served_dictionary
 from sim_target.nmt_slave import NmtSlave
 from sim_target.object_store import ObjectStore, is_pdo_comm, is_pdo_map
 from sim_target.pdo_image import PdoImage
@@ -28,7 +47,16 @@ from sim_target.sdo_server import SdoServer
 from sim_target.servo import AxisServo, ServoGains
 from sim_target.supervision import Supervision
 
+log = logging.getLogger(__name__)
+
 _HEARTBEAT_PERIOD: ObjectKey = (0x1017, 0)
+_CYCLE_PERIOD: ObjectKey = (0x1006, 0)
+#: The process values the drive's logic reads and writes every step: kept inside the drive
+#: where its EDS lacks them (invisible over SDO and PDO).
+PROCESS_VALUES = (CONTROLWORD, STATUSWORD, MODES_OF_OPERATION, MODES_OF_OPERATION_DISPLAY,
+                  TARGET_POSITION, TARGET_VELOCITY, TARGET_TORQUE, VELOCITY_OFFSET,
+                  TORQUE_OFFSET, POSITION_ACTUAL, VELOCITY_ACTUAL, TORQUE_ACTUAL,
+                  FOLLOWING_ERROR_ACTUAL, ERROR_CODE, ERROR_REGISTER)
 
 
 @dataclass
@@ -39,6 +67,7 @@ class DriveCounters:
     rpdo_ignored: int = 0  # PDOs received outside OPERATIONAL
     syncs: int = 0
     emcy_sent: int = 0
+    rpdo_refused: int = 0  # RPDO values of parameters the drive refused (kept what it had)
 
 
 class VirtualDrive:
@@ -49,23 +78,41 @@ class VirtualDrive:
     ``supervision``; the parameters they read come from one cache over the store
     (docs/virtual-drive-parameter-cache.md).
 
+    ``dictionary``: the drive's EDS, the virtual drive's own or any vendor's; the drive serves
+    it with its clock object 0x5FF0. ``factory``: what it was set up with for its machine and
+    its defaults for the objects its EDS lacks (docs/virtual-drive-any-vendor-eds.md); ``where``
+    names it in messages. ConfigError if the drive cannot work (no unit for its positions, no
+    rated torque).
+
     Per SYNC (CiA 301 §7.2.5): :meth:`begin_step` applies the RPDOs buffered since the last
     SYNC, advances the state machine one step and forms the motor command; after the plant step
     :meth:`end_step` samples the actual values, checks following error and software limits,
-    and sends the synchronous TPDOs. Wire units: position counts (0x608F increments per motor
-    revolution), velocity counts/s, torque per mille of 0x6076 (mN·m).
+    and sends the synchronous TPDOs. Wire units: those of the drive's factor group
+    (:func:`drivers.canopen.units.motor_units`: for the virtual drive's own EDS, position counts
+    of 0x608F increments per motor revolution, velocity counts/s), torque per mille of the rated
+    torque 0x6076 (mN·m).
     """
 
     def __init__(self, node_id: int, dictionary: Dictionary, send: Callable[[can.Message], None],
-                 *, fd: bool) -> None:
+                 *, fd: bool, factory: Factory | None = None, where: str | None = None) -> None:
         self.node_id = node_id
         self.fd = fd
         self._send = send
-        self.store = ObjectStore(dictionary, fd=fd)
-        self.store.before_write = check_write
+        factory = factory or Factory()
+        where = where or f"node {node_id}"
+        self.store = ObjectStore(served_dictionary(dictionary), fd=fd, factory=factory.values,
+                                 internal=PROCESS_VALUES)
+        if self.store.zero_defaults:
+            keys = self.store.zero_defaults
+            log.info("%s: %d objects of %s have no usable DefaultValue and start as zero: %s%s",
+                     where, len(keys), dictionary.source or "its EDS",
+                     ", ".join(f"0x{i:04X}:{s:02X}" for i, s in keys[:8]),
+                     ", ..." if len(keys) > 8 else "")
+        self._parameters = ParameterCache(self.store, factory, where)
+        self._parameters.current()  # ConfigError here, before the drive is on a bus
+        self.store.before_write = self._parameters.check_write
         self.store.on_write = self._on_sdo_write
         self.sdo = SdoServer(node_id, self.store)
-        self._parameters = ParameterCache(self.store)
         self._actual = AxisState()  # the motor as last sampled, shared with control/supervision
         self.nmt = NmtSlave(node_id, send)
         self.emcy = EmcyProducer(node_id, self.store, send)
@@ -111,30 +158,44 @@ class VirtualDrive:
         return self.control.stopped
 
     @property
-    def sync_timeout_ns(self) -> int | None:
-        """SYNC watchdog (ns; None: none), set by a wall-clock cabinet."""
-        return self.supervision.sync_timeout_ns
+    def sync_timeout_cycles(self) -> int | None:
+        """SYNC watchdog in periods of 0x1006 (None: none), set by a wall-clock cabinet; it
+        supervises only while 0x1006 ≠ 0."""
+        return self.supervision.sync_timeout_cycles
 
-    @sync_timeout_ns.setter
-    def sync_timeout_ns(self, value: int | None) -> None:
-        self.supervision.sync_timeout_ns = value
+    @sync_timeout_cycles.setter
+    def sync_timeout_cycles(self, value: int | None) -> None:
+        self.supervision.sync_timeout_cycles = value
+
+    @property
+    def sync_timeout_ns(self) -> int | None:
+        """The SYNC watchdog's timeout now (ns; None: not supervised)."""
+        cycles, period = self.sync_timeout_cycles, self._parameters.current().sync_period_ns
+        return None if cycles is None or not period else cycles * period
 
     @property
     def counters(self) -> DriveCounters:
         """What the drive has counted so far."""
         pdos = self.pdos
-        return DriveCounters(pdos.wrong_length, pdos.ignored, pdos.syncs, self.emcy.sent)
+        return DriveCounters(pdos.wrong_length, pdos.ignored, pdos.syncs, self.emcy.sent,
+                             pdos.refused)
 
     # -- units ------------------------------------------------------------------------------
     @property
-    def counts_per_rad(self) -> float:
-        """Encoder counts per motor radian from 0x608F."""
-        return self._parameters.current().counts_per_rad
+    def units(self) -> MotorUnits:
+        """The drive's wire units per motor radian (its factor group) and its rated torque."""
+        p = self._parameters.current()
+        return MotorUnits(p.position_per_rad, p.velocity_per_rad_s, p.rated_torque)
 
     @property
     def rated_torque(self) -> float:
-        """Motor rated torque 0x6076 in N·m."""
+        """Motor rated torque in N·m: 0x6076, else the factory's."""
         return self._parameters.current().rated_torque
+
+    @property
+    def parameters(self) -> Parameters:
+        """What a step reads from the drive's objects now (or the factory's defaults)."""
+        return self._parameters.current()
 
     @property
     def mode(self) -> int:
@@ -147,12 +208,12 @@ class VirtualDrive:
 
     @property
     def gear_ratio(self) -> float:
-        """Motor revolutions per shaft revolution, 0x6091."""
+        """Motor revolutions per shaft revolution, 0x6091, else the factory's."""
         return self._parameters.current().gear_ratio
 
     @property
     def cycle_time(self) -> float:
-        """SYNC period from 0x1006 (µs), else 0x60C2; s."""
+        """SYNC period from 0x1006 (µs), else 0x60C2, else the factory's; s."""
         return self._parameters.current().cycle_time
 
     def set_actual(self, state: AxisState) -> None:
@@ -171,7 +232,7 @@ class VirtualDrive:
 
     def _reset_communication(self, now_ns: int) -> None:
         self.pdos.invalidate()
-        self.supervision.consumer_last_ns = None
+        self.supervision.consumer_last_ns = self.supervision.guard_last_ns = None
         self.nmt.boot(now_ns)
 
     # -- frames in ------------------------------------------------------------------------------
@@ -184,6 +245,7 @@ class VirtualDrive:
         if msg.is_remote_frame:
             if can_id == self._cob_heartbeat:
                 self.nmt.guard()
+                self.supervision.guarded(now_ns)
             return
         if can_id == cob.NMT:
             self._on_nmt(bytes(msg.data), now_ns)
@@ -221,6 +283,8 @@ class VirtualDrive:
             self.control.step(self.store.get_int(CONTROLWORD), self._parameters.current())
         elif key == _HEARTBEAT_PERIOD:
             self.nmt.restart_heartbeat(self._now_ns)
+        elif key == _CYCLE_PERIOD:
+            self.supervision.restart_sync_watchdog(self._now_ns)
 
     # -- cycle ------------------------------------------------------------------------------
     def begin_step(self, now_ns: int) -> AxisCommand:
@@ -255,7 +319,8 @@ class VirtualDrive:
 
     # -- time -----------------------------------------------------------------------------
     def tick(self, now_ns: int) -> None:
-        """Time-driven duties: heartbeat producer, heartbeat consumer, SYNC watchdog."""
+        """Time-driven duties: heartbeat producer, heartbeat consumer, life guarding, SYNC
+        watchdog."""
         self._now_ns = now_ns
         p = self._parameters.current()
         nmt = self.nmt

@@ -73,6 +73,9 @@ class MujocoPlant:
             spec.add_sensor(name=f"{joint.name}_motor", type=mujoco.mjtSensor.mjSENS_JOINTPOS,
                             objtype=mujoco.mjtObj.mjOBJ_JOINT, objname=joint.name)
         self.zero_offset = rng.normal(0.0, math.radians(profile.offset_sigma_deg), n)
+        #: what each motor can give (N·m, motor side): rated torque × max_torque
+        self.peak_torque = np.array([j.drive.rated_torque * j.drive.max_torque
+                                     for j in robot.joints])
         peak = np.array([j.drive.rated_torque * j.drive.max_torque * j.drive.gear_ratio
                          for j in robot.joints])
         self._brake = BRAKE_FACTOR * peak

@@ -30,8 +30,10 @@ class NmtSlave:
         self._guard_toggle = 0
 
     def boot(self, now_ns: int) -> None:
-        """The boot-up frame, PRE-OPERATIONAL, and a heartbeat due at once."""
+        """The boot-up frame, PRE-OPERATIONAL, and a heartbeat due at once; the guarding
+        toggle starts again at 0."""
         self.state = NmtState.BOOTUP
+        self._guard_toggle = 0
         self._send_state()
         self.state = NmtState.PRE_OPERATIONAL
         self.heartbeat_due_ns = now_ns

@@ -2,15 +2,32 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 
 from drivers.canopen import cob, datatypes
 from drivers.canopen import sdo_codec as s
+from drivers.canopen.datatypes import DataType
 from drivers.canopen.eds import Dictionary, ObjectInfo
 from drivers.canopen.objects import ObjectKey
 from drivers.canopen.pdo import MappedObject, unpack_mapping_value
 
 Value = int | float | str | bytes | bool
+
+#: The data types the store can serve: the fixed-size ones and the strings and domains.
+_SERVED = frozenset(DataType)
+
+
+def type_zero(data_type: int) -> Value:
+    """The zero of a data type: 0, 0.0, False, an empty string or an empty domain."""
+    if data_type in (DataType.REAL32, DataType.REAL64):
+        return 0.0
+    if data_type == DataType.BOOLEAN:
+        return False
+    if data_type == DataType.VISIBLE_STRING:
+        return ""
+    if data_type in (DataType.OCTET_STRING, DataType.DOMAIN):
+        return b""
+    return 0
 
 
 def is_pdo_comm(index: int) -> bool:
@@ -25,7 +42,12 @@ class ObjectStore:
     """Typed values of one node's objects, served over SDO (implements the ``ObjectStore``
     protocol of :mod:`sim_target.sdo_server`).
 
-    Values start from the EDS defaults. Writes are checked as a drive checks them (CiA 301):
+    Values start from the EDS defaults, with ``factory`` over them (what the drive was set up
+    with: :mod:`sim_target.factory`); an object whose default the EDS does not give (or the
+    loader could not use) starts as its type's zero (:attr:`zero_defaults` lists them).
+    ``internal``: process values the drive's logic keeps even where the EDS lacks the object
+    (setpoints, actual values): they start as 0 and are invisible over SDO and PDO. Writes are
+    checked as a drive checks them (CiA 301):
     access type, exact size, the EDS value range, and the PDO rules of §7.5.2.35/36: a PDO's
     mapping may only change while the PDO is disabled (COB-ID bit 31 set) and its count is 0,
     every entry must exist and be mappable, and the mapped length must fit the frame (8 bytes
@@ -37,9 +59,27 @@ class ObjectStore:
     docs/virtual-drive-parameter-cache.md.
     """
 
-    def __init__(self, dictionary: Dictionary, *, fd: bool) -> None:
+    def __init__(self, dictionary: Dictionary, *, fd: bool,
+                 factory: Mapping[ObjectKey, Value] | None = None,
+                 internal: Iterable[ObjectKey] = ()) -> None:
         self.dictionary = dictionary
         self.fd = fd
+        factory = factory or {}
+        defaults: dict[ObjectKey, Value] = {}
+        zeros = []
+        for key, info in dictionary.items():
+            if key in factory:
+                defaults[key] = factory[key]
+            elif info.default is not None:
+                defaults[key] = info.default
+            else:
+                defaults[key] = type_zero(info.data_type)
+                zeros.append(key)
+        defaults.update((key, 0) for key in internal if key not in dictionary)
+        self._defaults = defaults
+        self._communication = {k: v for k, v in defaults.items() if 0x1000 <= k[0] <= 0x1FFF}
+        #: the objects that start as their type's zero: the EDS gives no usable DefaultValue
+        self.zero_defaults = tuple(zeros)
         self.values: dict[ObjectKey, Value] = {}
         #: writes through the store so far; compare to keep values derived from the objects
         self.generation = 0
@@ -49,11 +89,8 @@ class ObjectStore:
         self.reset()
 
     def reset(self, communication_only: bool = False) -> None:
-        """Restore EDS defaults (all, or only the communication area 0x1000..0x1FFF)."""
-        for key, info in self.dictionary.items():
-            if communication_only and not 0x1000 <= key[0] <= 0x1FFF:
-                continue
-            self.values[key] = info.default if info.default is not None else 0
+        """Restore the defaults (all, or only the communication area 0x1000..0x1FFF)."""
+        self.values.update(self._communication if communication_only else self._defaults)
         self.generation += 1
 
     def __getitem__(self, key: ObjectKey) -> Value:
@@ -76,6 +113,8 @@ class ObjectStore:
             exists = any(k[0] == index for k in self.dictionary)
             raise s.SdoAbort(s.ABORT_SUBINDEX_DOES_NOT_EXIST if exists
                              else s.ABORT_OBJECT_DOES_NOT_EXIST)
+        if info.data_type not in _SERVED:  # a type the drive cannot encode (e.g. INTEGER24)
+            raise s.SdoAbort(s.ABORT_UNSUPPORTED_ACCESS)
         return info
 
     def sdo_read(self, index: int, subindex: int) -> bytes:
@@ -138,20 +177,28 @@ class ObjectStore:
         elif self.get_int((key[0], 0)) != 0:
             raise s.SdoAbort(s.ABORT_DEVICE_STATE)
 
+    def static_mapping(self, map_index: int) -> bool:
+        """The mapping is the drive's own: its count (sub 0) is read-only in the EDS."""
+        info = self.dictionary.get((map_index, 0))
+        return info is not None and not info.writable
+
     def mapping(self, map_index: int, count: int | None = None) -> list[MappedObject]:
-        """The mapped objects of a mapping parameter (0x1600.. / 0x1A00..)."""
+        """The mapped objects of a mapping parameter (0x1600.. / 0x1A00..). A static mapping
+        maps what it says: its objects' PDOMapping and access flags are not asked."""
         if count is None:
             count = self.get_int((map_index, 0))
+        static = self.static_mapping(map_index)
         out = []
         for sub in range(1, count + 1):
             raw = self.values.get((map_index, sub))
             if not isinstance(raw, int):
                 raise s.SdoAbort(s.ABORT_SUBINDEX_DOES_NOT_EXIST)
             key, bits = unpack_mapping_value(raw)
-            out.append(self._mapped(key, bits, is_rx=map_index < 0x1A00))
+            out.append(self._mapped(key, bits, is_rx=map_index < 0x1A00, static=static))
         return out
 
-    def _mapped(self, key: ObjectKey, bits: int, *, is_rx: bool) -> MappedObject:
+    def _mapped(self, key: ObjectKey, bits: int, *, is_rx: bool,
+                static: bool = False) -> MappedObject:
         if key[0] in datatypes.DUMMY_INDICES:
             if not is_rx:
                 raise s.SdoAbort(s.ABORT_CANNOT_MAP)
@@ -162,8 +209,8 @@ class ObjectStore:
         info = self.dictionary.get(key)
         if info is None:
             raise s.SdoAbort(s.ABORT_OBJECT_DOES_NOT_EXIST)
-        ok_access = info.writable if is_rx else info.readable
-        if not info.pdo_mappable or not ok_access or not datatypes.is_fixed_size(info.data_type):
+        ok_access = static or (info.pdo_mappable and (info.writable if is_rx else info.readable))
+        if not ok_access or not datatypes.is_fixed_size(info.data_type):
             raise s.SdoAbort(s.ABORT_CANNOT_MAP)
         entry = MappedObject(key, info.data_type)
         if entry.size * 8 != bits:

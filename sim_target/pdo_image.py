@@ -3,6 +3,7 @@ TPDOs sent on SYNC (CiA 301 §7.2.2)."""
 
 from __future__ import annotations
 
+import logging
 import operator
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -21,10 +22,14 @@ from drivers.canopen.objects import (
     ObjectKey,
 )
 from drivers.canopen.pdo import FrameCodec, PdoMap, compile_frame
+from drivers.canopen.sdo_codec import SdoAbort, describe_abort
+from drivers.errors import ConfigError
 from sim_target.drive_frame import DriveFrame
 from sim_target.emcy_producer import EMCY_PDO_LENGTH, EMCY_PDO_TOO_LONG, EmcyProducer
 from sim_target.nmt_slave import NmtSlave
 from sim_target.object_store import ObjectStore
+
+log = logging.getLogger(__name__)
 
 #: Objects an RPDO may write straight into the store's dictionary: setpoints, no parameter of
 #: :class:`~sim_target.drive_parameters.Parameters`. An RPDO mapping anything else writes
@@ -53,9 +58,12 @@ class PdoImage:
     """The PDOs of one node over its ``store``, allowed while ``nmt`` says so.
 
     The mappings (0x1400.. / 0x1600.., 0x1800.. / 0x1A00..) are compiled again after
-    :meth:`invalidate` (a write to a PDO's parameters, a reset), before they are next used.
+    :meth:`invalidate` (a write to a PDO's parameters, a reset), before they are next used. A
+    PDO enabled by its EDS defaults with a mapping the drive cannot send (an object it has not
+    got, too long for the frame) stays silent, logged once.
     Counts: ``syncs`` seen, RPDOs ``ignored`` outside OPERATIONAL, RPDOs of the
-    ``wrong_length`` (each answered with its EMCY).
+    ``wrong_length`` (each answered with its EMCY), RPDO values ``refused`` (a parameter the
+    drive refuses as it would refuse the SDO write: it keeps what it had).
     """
 
     def __init__(self, store: ObjectStore, nmt_slave: NmtSlave, emcy: EmcyProducer,
@@ -63,6 +71,7 @@ class PdoImage:
         self.syncs = 0
         self.ignored = 0
         self.wrong_length = 0
+        self.refused = 0
         self._store = store
         self._values = store.values
         self._nmt = nmt_slave
@@ -72,6 +81,7 @@ class PdoImage:
         self._rpdos: dict[int, Rpdo] = {}
         self._tpdos: list[Tpdo] = []
         self._dirty = True
+        self._refused: set[tuple[int, tuple[object, ...]]] = set()  # (comm index, mapping)
 
     def invalidate(self) -> None:
         """The PDO parameters changed: compile the mappings again before their next use."""
@@ -123,9 +133,19 @@ class PdoImage:
                     self._send(frame(tpdo.codec.cob_id, data, fd, kind=DriveFrame))
 
     def _apply(self, rpdo: Rpdo, values: tuple[int, ...]) -> None:
-        store = self._values if rpdo.setpoints_only else self._store  # else: counted
+        if rpdo.setpoints_only:
+            store = self._values
+            for key, value in zip(rpdo.keys, values, strict=True):
+                store[key] = value
+            return
+        counted = self._store  # a parameter: through the store, checked as an SDO write is
         for key, value in zip(rpdo.keys, values, strict=True):
-            store[key] = value
+            try:
+                counted.before_write(key, value)
+            except SdoAbort:
+                self.refused += 1  # the drive keeps what it had (a mode it does not run, ...)
+                continue
+            counted[key] = value
 
     def _compile(self) -> None:
         store = self._store
@@ -135,13 +155,18 @@ class PdoImage:
                 comm = (0x1400 if is_rx else 0x1800) + n
                 if (comm, 1) not in store.values or not store.pdo_enabled(comm):
                     continue
-                entries = tuple(store.mapping(comm + 0x200))
-                if not entries:
-                    continue
                 cob_id = store.get_int((comm, 1)) & cob.COB_ID_MASK
-                ttype = store.get_int((comm, 2))
-                codec = compile_frame([(0, PdoMap(n + 1, is_rx, cob_id, entries, self._fd,
-                                                  ttype))])
+                ttype = store.values.get((comm, 2), 255)  # an EDS without it: event-driven
+                assert isinstance(ttype, int)
+                try:
+                    entries = tuple(store.mapping(comm + 0x200))
+                    if not entries:
+                        continue
+                    codec = compile_frame([(0, PdoMap(n + 1, is_rx, cob_id, entries, self._fd,
+                                                      ttype))])
+                except (SdoAbort, ConfigError) as exc:
+                    self._refuse(comm, exc)
+                    continue
                 keys = tuple(f.key for f in codec.fields)
                 if is_rx:
                     self._rpdos[cob_id] = Rpdo(codec, keys, ttype <= 240,
@@ -150,6 +175,17 @@ class PdoImage:
                     self._tpdos.append(Tpdo(codec, _reader(keys),
                                             max(1, ttype) if ttype <= 240 else 1))
         self._dirty = False
+
+    def _refuse(self, comm: int, exc: SdoAbort | ConfigError) -> None:
+        """A PDO the drive cannot send or take: silent, logged once per mapping."""
+        mapping = tuple(self._values.get((comm + 0x200, sub)) for sub in range(65))
+        if (comm, mapping) in self._refused:
+            return
+        self._refused.add((comm, mapping))
+        why = describe_abort(exc.code) if isinstance(exc, SdoAbort) else str(exc)
+        log.warning("%s 0x%04X (COB-ID 0x%03X) is enabled but its mapping cannot be used "
+                    "(%s): the PDO is left out", "RPDO" if comm < 0x1800 else "TPDO", comm,
+                    self._store.get_int((comm, 1)) & cob.COB_ID_MASK, why)
 
 
 def _reader(keys: tuple[ObjectKey, ...]) -> Callable[[Mapping[ObjectKey, object]],

@@ -67,10 +67,13 @@ class RobotPlant(Plant, Protocol):
     """A plant that is a robot arm: its true TCP pose, and torques from outside on its links.
 
     ``external_torque``: (n_joints,) N·m, link side, added to every step's joint torques until
-    changed (fault injection: a collision; NaN: a diverging physics).
+    changed (fault injection: a collision; NaN: a diverging physics). ``peak_torque``:
+    (n_joints,) N·m, motor side, what each motor can give (the torque limit of a drive that
+    has no 0x6072).
     """
 
     external_torque: np.ndarray
+    peak_torque: np.ndarray
 
     def tcp_truth(self) -> TcpPose:
         """The true TCP pose after the last step (the caller's own arrays)."""

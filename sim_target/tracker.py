@@ -11,7 +11,7 @@ import math
 import socket
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 
 import numpy as np
@@ -19,6 +19,7 @@ import numpy as np
 from drivers.errors import ConfigError, TrackerError
 from drivers.tracker import codec
 from drivers.tracker.codec import Datagram, Sample, Status
+from sim_target.tracker_placement import Placer, TrackerPlacement, matrix_to_quat
 
 #: Sequence numbers wrap at this modulus (the codec's field width).
 SEQUENCE_MODULUS: int = 2**32  # the codec's u32 sequence field
@@ -44,7 +45,10 @@ class TrackerConfig:
         clock_drift: tracker clock rate error (s/s; 15e-6 = 15 µs/s), |drift| < 1e-3.
         noise_floor_m: position noise std at zero distance, per axis (m).
         noise_per_m: growth of the noise std with distance to the tracker (m/m).
-        tracker_position_m: tracker head in the world frame (m), ``(3,)``.
+        placement: where the tracker stands in the cell (its origin and axes in the robot's
+            base frame) and the reflector's offset from the TCP; it measures and sends the
+            reflector's position and the probe's orientation in its own frame. Default: at the
+            base's origin, with its axes, the reflector at the TCP.
         latency_s: mean delay from the last sample of a datagram to its delivery (s).
         jitter_s: std of the delay (s); one-sided: the delay is at least
             ``latency_s − jitter_s`` (and never negative), mean ``latency_s``.
@@ -68,7 +72,7 @@ class TrackerConfig:
     clock_drift: float = 15e-6
     noise_floor_m: float = 7.5e-6
     noise_per_m: float = 3e-6
-    tracker_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    placement: TrackerPlacement = field(default_factory=TrackerPlacement)
     latency_s: float = 3e-3
     jitter_s: float = 0.3e-3
     allow_reorder: bool = False
@@ -90,15 +94,15 @@ class TrackerConfig:
             self.rate_hz, self.clock_offset_s, self.clock_drift, self.noise_floor_m,
             self.noise_per_m, self.latency_s, self.jitter_s, self.drop_probability,
             self.beam_break_rate_hz, self.beam_break_mean_s, self.outlier_probability,
-            self.outlier_magnitude_m, self.orientation_sigma_rad, *self.tracker_position_m))
+            self.outlier_magnitude_m, self.orientation_sigma_rad))
         _require(finite, "all numbers", "finite", self)
         _require(1.0 <= self.rate_hz <= 1e5, "rate_hz", "1..100000 Hz", self.rate_hz)
         _require(abs(self.clock_drift) < 1e-3, "clock_drift", "|drift| < 1e-3 s/s",
                  self.clock_drift)
         _require(self.noise_floor_m >= 0, "noise_floor_m", ">= 0 m", self.noise_floor_m)
         _require(self.noise_per_m >= 0, "noise_per_m", ">= 0 m/m", self.noise_per_m)
-        _require(len(self.tracker_position_m) == 3, "tracker_position_m", "3 coordinates (m)",
-                 self.tracker_position_m)
+        _require(isinstance(self.placement, TrackerPlacement), "placement",
+                 "a TrackerPlacement", self.placement)
         _require(self.latency_s >= 0, "latency_s", ">= 0 s", self.latency_s)
         _require(self.jitter_s >= 0, "jitter_s", ">= 0 s", self.jitter_s)
         _require(1 <= self.samples_per_datagram <= codec.MAX_SAMPLES, "samples_per_datagram",
@@ -156,9 +160,11 @@ class TrackerCounters:
 class VirtualTracker:
     """A seeded, lock-step virtual laser tracker.
 
-    Every delay runs in simulated time: call :meth:`observe` (or let :meth:`due` read
-    ``truth``) once per plant step, then send what :meth:`due` returns, e.g. with
-    :class:`UdpSender` (loopback only by default).
+    Every delay runs in simulated time: call :meth:`observe` or :meth:`observe_pose` (or let
+    :meth:`due` read ``truth``) once per plant step, then send what :meth:`due` returns, e.g.
+    with :class:`UdpSender` (loopback only by default). Observations are the TCP's true pose in
+    the robot's base frame; what the tracker measures and sends is the reflector in its own
+    frame (``config.placement``).
 
     Args:
         config: the tracker's constant configuration.
@@ -167,7 +173,8 @@ class VirtualTracker:
         truth_orientation: optional callable returning the true TCP orientation as a unit
             quaternion ``(w, x, y, z)``; identity if absent. Read at each observation.
         record_truth: keep ``(sim_ns, tracker_ns, true position)`` of every sample for
-            :meth:`take_truth` (grows until taken; for tests and benchmarks).
+            :meth:`take_truth` (the reflector, tracker frame; grows until taken; for tests and
+            benchmarks).
     """
 
     def __init__(
@@ -185,8 +192,10 @@ class VirtualTracker:
         self._period_ns = round(1e9 / config.rate_hz)
         self._offset_ns = round(config.clock_offset_s * 1e9)
         self._scale = 1.0 + config.clock_drift
-        tx, ty, tz = (float(v) for v in config.tracker_position_m)
-        self._tracker_pos = (tx, ty, tz)
+        placer = Placer(config.placement)
+        self._placer = None if placer.identity else placer
+        #: the TCP's orientation is needed: for the reflector offset or a 6-DoF probe
+        self._wants_orientation = placer.has_offset or config.orientation_every > 0
         self._latency_ns = config.latency_s * 1e9
         self._jitter_ns = config.jitter_s * 1e9
         # Batch buffers, filled one row per sample: sim ns, tracker ns, truth (m), quaternion.
@@ -222,15 +231,26 @@ class VirtualTracker:
     # ---------------------------------------------------------------- input
     def observe(self, sim_ns: int, position: np.ndarray,
                 orientation: np.ndarray | None = None) -> None:
-        """Push the true TCP position (m, ``(3,)``) at sim time ``sim_ns`` (ns).
+        """Push the true TCP position (m, ``(3,)``, base frame) at sim time ``sim_ns`` (ns),
+        with its orientation (a unit quaternion ``(w, x, y, z)``, base ← TCP; None: the base's
+        axes), which places the reflector (``placement.reflector_offset_m``) and is what a
+        6-DoF probe reports.
 
         Generates every tracker sample measured in ``(previous observation, sim_ns]``, the truth
-        interpolated linearly between the two observations. Observations must not go back.
+        (the reflector in the tracker's frame) interpolated linearly between the two
+        observations. Observations must not go back.
         """
         x, y, z = np.asarray(position, dtype=float).tolist()
-        p = (x, y, z)
-        q = (_IDENTITY_Q if orientation is None
-             else tuple(np.asarray(orientation, dtype=float).tolist()))
+        p: Vec3 = (x, y, z)
+        q: tuple[float, ...]
+        if self._placer is not None:
+            p, q = self._placer.to_tracker(
+                p, None if orientation is None
+                else np.asarray(orientation, dtype=float).tolist())
+            x, y, z = p
+        else:
+            q = (_IDENTITY_Q if orientation is None
+                 else tuple(np.asarray(orientation, dtype=float).tolist()))
         prev = self._prev
         if prev is None:
             # First sample: the first tick of the tracker grid at or after this instant.
@@ -264,6 +284,15 @@ class VirtualTracker:
             t = self.sim_time_ns(tau)
         self._next_tau = tau
         self._prev = (sim_ns, p, q)
+
+    def observe_pose(self, sim_ns: int, position: np.ndarray, rotation: np.ndarray) -> None:
+        """:meth:`observe` of the TCP at ``position`` (m, ``(3,)``) with ``rotation``
+        (``(3, 3)``, base ← TCP), both in the base frame: the rotation is used (converted to a
+        quaternion) only when the reflector has an offset or the probe reports orientation."""
+        if self._wants_orientation:
+            self.observe(sim_ns, position, np.array(matrix_to_quat(rotation)))
+        else:
+            self.observe(sim_ns, position)
 
     def due_deliveries(self, sim_ns: int) -> list[Delivery]:
         """Deliveries whose arrival time is at or before ``sim_ns`` (ns), in arrival order.
@@ -320,7 +349,6 @@ class VirtualTracker:
     def _emit(self) -> None:
         cfg, k = self.config, self._k
         self._n = 0
-        tx, ty, tz = self._tracker_pos
         floor, per_m, magnitude = cfg.noise_floor_m, cfg.noise_per_m, cfg.outlier_magnitude_m
         # the draws of shape (k, 3), flat: the same numbers, a cheaper call
         noise = _triples(self._rng_noise.standard_normal(3 * k).tolist())
@@ -342,8 +370,8 @@ class VirtualTracker:
                 sigmas.append(0.0)
                 status.append(_BEAM_BROKEN)
                 continue
-            dx, dy, dz = x - tx, y - ty, z - tz
-            sigma = floor + per_m * math.sqrt(dx * dx + dy * dy + dz * dz)
+            # in the tracker's frame: the distance to the tracker is the norm
+            sigma = floor + per_m * math.sqrt(x * x + y * y + z * z)
             mx, my, mz = x + nx * sigma, y + ny * sigma, z + nz * sigma
             if is_outlier:
                 norm = math.sqrt(ox * ox + oy * oy + oz * oz)

@@ -45,7 +45,9 @@ def make_cabinet(n_axes: int = 2, *, mode: str = "csp", fd: bool = True,
     axes = [{"name": f"J{i + 1}", "node_id": i + 1, "gear_ratio": 100.0, "inertia": 1.0,
              "position_limits": [-3.0, 3.0], "velocity_limit": 5.0, **(axis or {})}
             for i in range(n_axes)]
-    raw: dict[str, Any] = {"bus": bus, "defaults": {"mode": mode}, "axis": axes, **(extra or {})}
+    # the virtual drive is parameterised by the master (its EDS defaults are one gear for all)
+    raw: dict[str, Any] = {"bus": bus, "defaults": {"mode": mode, "write_units": True},
+                           "axis": axes, **(extra or {})}
     return parse_cabinet(raw)
 
 

@@ -401,13 +401,8 @@ CASES = [
     Case("eds-unknown-data-type", _needles(
         _with_eds(_eds_edit("607A", "DataType=0x0004", "DataType=0x0099")),
         "object 0x607A:00 (Target position)", "an unknown DataType is read as DOMAIN")),
-    Case("eds-wrong-type", _needles(
-        _with_eds(_eds_edit("608Fsub1", "DefaultValue=1048576", "DefaultValue=abc")),
-        "object 0x608F:01", "DefaultValue = 'abc' is not a value of DataType 0x0007")),
-    Case("eds-out-of-range", _needles(
-        _with_eds(_eds_edit("608Fsub1", "DefaultValue=1048576",
-                            "DefaultValue=1048576\nLowLimit=1\nHighLimit=4096")),
-        "object 0x608F:01", "DefaultValue = 1048576 is outside LowLimit..HighLimit = 1..4096")),
+    # (a DefaultValue of the wrong type, or outside its limits, is a warning: `hil plan` lists
+    # it, tests/test_drive_profile.py; it is refused only where the session relies on it)
     Case("eds-limit-refuses-a-cabinet-value", lambda f: [
         *_with_eds(_J1_EDS_LIMIT)(f), str(f.cabinet), "axis J1 (node 1): counts_per_rev",
         "0x608F:01", "= 1048576, outside its allowed range 1..4096"]),

@@ -11,6 +11,7 @@ import pytest
 from drivers.cabinet_checks import cabinet_budget
 from drivers.cabinet_file import load_cabinet, parse_cabinet
 from drivers.canopen.commissioning import commissioning_writes, interpolation_period
+from drivers.canopen.drive_profile import eds_profile
 from drivers.canopen.layout import axis_layouts, master_codecs
 from drivers.errors import ConfigError
 from hil.cli import builtin_cabinet
@@ -95,14 +96,16 @@ def test_bad_files_are_refused_naming_the_file(tmp_path: Path) -> None:
 
 
 def test_unit_scaling_round_trips_with_direction_and_offset() -> None:
+    """The units of the file's axis on the virtual drive (increments: its EDS's 2^20 per motor
+    revolution), as the master converts them."""
     cabinet = make_cabinet(1, axis={"direction": -1, "zero_offset": 12345, "gear_ratio": 121.5,
                                     "rated_torque": 2.0})
-    a = cabinet.axes[0]
-    counts = a.to_counts(0.5)
+    units = eds_profile(cabinet, cabinet.axes[0]).units
+    counts = units.position(0.5)
     assert counts == round(-0.5 * (1 << 20) * 121.5 / (2 * math.pi)) + 12345
-    assert a.from_counts(counts) == pytest.approx(0.5, abs=1e-7)
-    assert a.torque_to_permille(243.0) == -1000  # 243 N·m link = 2 N·m motor = rated
-    assert a.permille_to_torque(-1000) == pytest.approx(243.0)
+    assert units.angle(counts) == pytest.approx(0.5, abs=1e-7)
+    assert units.permille(243.0) == -1000  # 243 N·m link = 2 N·m motor = rated
+    assert units.torque(-1000) == pytest.approx(243.0)
 
 
 def test_interpolation_period_encoding() -> None:
@@ -116,7 +119,8 @@ def test_interpolation_period_encoding() -> None:
 
 def test_commissioning_maps_pdos_in_the_cia301_order() -> None:
     cabinet = make_cabinet(2)
-    plan = [w for w in commissioning_writes(cabinet, axis_layouts(cabinet)) if w.node_id == 2]
+    plan = [w for w in commissioning_writes(cabinet, axis_layouts(cabinet)).writes
+            if w.node_id == 2]
     rpdo1 = [(w.index, w.subindex, w.value) for w in plan if w.index in (0x1400, 0x1600)]
     assert rpdo1 == [
         (0x1400, 1, 0x80000200),  # disable (shared COB-ID 0x200)
@@ -145,7 +149,8 @@ def test_drive_placement_puts_the_velocity_offset_on_a_second_shared_rpdo() -> N
     cabinet = placed_cabinet(builtin, "drive")
     tx, _ = master_codecs(cabinet)
     assert [(c.cob_id, c.wire_len) for c in tx] == [(0x200, 48), (0x300, 24)]
-    plan = [w for w in commissioning_writes(cabinet, axis_layouts(cabinet)) if w.node_id == 3]
+    plan = [w for w in commissioning_writes(cabinet, axis_layouts(cabinet)).writes
+            if w.node_id == 3]
     mapping2 = [w.value for w in plan if w.index == 0x1601 and w.subindex > 0]
     # dummies (UNSIGNED32, 0x0007) over axes 1-2 and 4-6, its own 0x60B1 third
     assert mapping2 == [0x00070020] * 2 + [0x60B10020] + [0x00070020] * 3

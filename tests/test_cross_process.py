@@ -28,6 +28,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import warnings
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -119,13 +120,25 @@ class Shell:
 
 
 def _group_alive(pgid: int) -> bool:
+    """A process of group ``pgid`` is still running. A zombie does not count: it has exited,
+    and only waits for a parent to reap it. Orphans are reaped by PID 1, which on some hosts
+    (containers) does so late: e.g. the multiprocessing resource trackers of `hil run` and of
+    its logger, which end right after their parents by design."""
     try:
         os.killpg(pgid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:  # the group exists, it is just not ours to signal
-        return True
-    return True
+        pass
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        state, group = fields[0], int(fields[2])  # after "pid (comm)": state, ppid, pgrp
+        if group == pgid and state not in ("Z", "X"):
+            return True
+    return False
 
 
 def _kill_group(pgid: int) -> None:
@@ -160,10 +173,10 @@ def q(path: Path | str) -> str:
     return shlex.quote(str(path))
 
 
-def start_sim_target(d: Path, cabinet: Path = CABINET) -> str:
+def start_sim_target(d: Path, cabinet: Path = CABINET, extra: str = "") -> str:
     """Shell lines: sim-target in the background ($SIM), wait for its first line (-> ready)."""
     return textwrap.dedent(f"""\
-        {q(HIL)} sim-target --cabinet {q(cabinet)} --clock wall \\
+        {q(HIL)} sim-target --cabinet {q(cabinet)} --clock wall{extra} \\
             > {q(d / "sim.out")} 2> {q(d / "sim.err")} &
         SIM=$!
         echo $SIM > {q(d / "sim.pid")}
@@ -197,9 +210,9 @@ def stop_sim_target(d: Path, sig: str = "TERM") -> str:
         """)
 
 
-def command(d: Path, name: str, args: str) -> str:
+def command(d: Path, name: str, args: str, timeout: float = COMMAND_TIMEOUT) -> str:
     """Shell line: one master command, output to NAME.out, exit status to NAME.rc."""
-    return (f"timeout --foreground -k 5 {COMMAND_TIMEOUT} {args} > {q(d / f'{name}.out')} 2>&1; "
+    return (f"timeout --foreground -k 5 {timeout:g} {args} > {q(d / f'{name}.out')} 2>&1; "
             f"echo $? > {q(d / f'{name}.rc')}\n")
 
 
@@ -262,11 +275,12 @@ def check_scan(shell: Shell, name: str, state: str) -> None:
     assert "!" not in out and "missing from the cabinet file" not in out, out
 
 
-def check_sim_stopped(shell: Shell, min_syncs: int) -> int:
+def check_sim_stopped(shell: Shell, min_syncs: int, first_line: re.Pattern[str] = FIRST_LINE
+                      ) -> int:
     """sim-target printed its first line, exited 0 and cleanly; returns its SYNC count."""
     sim_out = shell.text("sim.out")
     assert shell.text("ready").strip() == "1", shell.describe()
-    assert FIRST_LINE.match(sim_out.splitlines()[0]), sim_out
+    assert first_line.match(sim_out.splitlines()[0]), sim_out
     assert not (shell.dir / "sim.hung").exists(), shell.describe()
     assert shell.rc("sim") == 0, shell.describe()
     m = STOPPED.search(sim_out)
@@ -285,12 +299,13 @@ def check_sim_stopped(shell: Shell, min_syncs: int) -> int:
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory) -> Shell:
-    """sim-target; scan (fresh drives); demo --external 1 s; scan again; SIGTERM."""
+    """sim-target; scan (fresh drives); doctor; demo --external 1 s; scan again; SIGTERM."""
     d = tmp_path_factory.mktemp("session")
     cab = q(CABINET)
     body = start_sim_target(d) + 'if [ "$ready" = 1 ]; then\n'
     body += command(d, "scan1", hil(f"scan --cabinet {cab} --nodes 1-8"))
-    body += command(d, "demo", hil(f"demo --external --cabinet {cab} --seconds 1"))
+    body += command(d, "doctor", hil(f"doctor --cabinet {cab}"))
+    body += command(d, "demo", hil(f"demo --external --yes --cabinet {cab} --seconds 1"))
     body += command(d, "scan2", hil(f"scan --cabinet {cab} --nodes 1-8"))
     body += "fi\n" + stop_sim_target(d, "TERM")
     return run_netns(body, d)
@@ -441,6 +456,20 @@ def test_scan_lists_the_six_drives_before_and_after_a_session(session: Shell) ->
     check_scan(session, "scan2", "PRE_OPERATIONAL")
 
 
+def test_doctor_reads_every_drive_of_another_process(session: Shell) -> None:
+    """`hil doctor` over the wire: each drive's identity, modes, units, PDOs, supervision and
+    the commissioning the master would do, all read over SDO from sim-target's drives."""
+    out = session.text("doctor.out")
+    assert session.rc("doctor") == 0, session.describe()
+    assert "(read over SDO; nothing written)" in out and "NOT READ" not in out, out
+    for node in NODES:
+        assert f"(node {node}), EDS " in out, out
+    assert out.count(f"identity: vendor {VENDOR_ID}, product {PRODUCT_CODE}") == len(NODES), out
+    assert out.count("modes: CSP, CSV, CST (0x6502 = 0x00000380)") == len(NODES), out
+    assert out.count("commissioning: ") == len(NODES), out
+    # The demo that follows commissions and moves the same drives (its own test).
+
+
 def test_sim_target_stops_cleanly_on_sigterm(session: Shell) -> None:
     # The demo's master sent a SYNC for every cycle of the motion (and of enable/disable).
     check_sim_stopped(session, min_syncs=round(1.0 / CYCLE_TIME))
@@ -492,9 +521,9 @@ def two_sessions(tmp_path_factory: pytest.TempPathFactory) -> Shell:
     d = tmp_path_factory.mktemp("two")
     cab = q(CABINET)
     body = start_sim_target(d) + 'if [ "$ready" = 1 ]; then\n'
-    body += command(d, "demo1", hil(f"demo --external --cabinet {cab} --seconds 0.5"))
+    body += command(d, "demo1", hil(f"demo --external --yes --cabinet {cab} --seconds 0.5"))
     body += "sleep 1.0\n"  # longer than the drives' master-heartbeat timeout (0.5 s)
-    body += command(d, "demo2", hil(f"demo --external --cabinet {cab} --seconds 0.5"))
+    body += command(d, "demo2", hil(f"demo --external --yes --cabinet {cab} --seconds 0.5"))
     body += "fi\n" + stop_sim_target(d, "TERM")
     return run_netns(body, d)
 
@@ -597,3 +626,267 @@ def test_master_recovers_from_a_cabinet_stall(stall_session: Shell) -> None:
         f"{ {d: after.count(d) for d in sorted(set(after), key=str)} }; "
         f"cycles reported complete: {sum(r['complete'])}/{len(lags)}")
     check_sim_stopped(shell, min_syncs=len(lags))
+
+
+# -- a vendor's drive: the Nanotec C5-E-2-09 personality, moved ---------------------------------
+
+# The public vendor EDS files (../shared/eds beside the repository, as CI has it; never copied
+# into the repository). README.md there lists each file's quirks.
+SHARED_EDS = ROOT.parent / "shared" / "eds"
+NANOTEC_EDS = SHARED_EDS / "nanotec_C5-E-2-09.eds"
+NANOTEC_CYCLE_TIME = 0.004  # s
+# One axis served with the drive's own object dictionary: its static PDOs, its factor group
+# (positions in 0.1° of the link, 0x60A8), its identity. Gear 1 and the ideal plant: the link is
+# the motor, and the drive reports the setpoint it got, in its position units.
+NANOTEC_CABINET = """\
+[bus]
+interface = "udp_multicast"
+channel = "239.74.163.2"
+bitrate = 1_000_000
+cycle_time = {cycle_time}
+
+[[axis]]
+name = "A1"
+node_id = 1
+eds = {eds}
+mode = "csp"
+gear_ratio = 1.0
+counts_per_rev = 4096
+rated_torque = 0.5
+plant = "ideal"
+"""
+NANOTEC_FIRST_LINE = re.compile(
+    r"hil sim-target: 1 virtual CiA 402 drives \(nodes 1\) on udp_multicast:239\.74\.163\.2, "
+    r".*clock wall; SIGINT/SIGTERM to stop")
+# 0x1018:01..03 and 0x6502 as the EDS has them (DefaultValue): Nanotec's vendor ID 0x26C.
+NANOTEC_IDENTITY = "identity: vendor 0x0000026C, product 0x00000011, revision 0x08A50000"
+NANOTEC_MODES = "modes: PP, VL, PV, TQ, HM, IP, CSP, CSV, CST (0x6502 = 0x000003EF)"
+NANOTEC_UNIT_MDEG = 100.0  # one position unit (0x60A8: 0.1°) in mdeg
+NANOTEC_TPDOS_PER_CYCLE = 2  # statusword + mode display; position actual (its static mapping)
+
+
+def require_shared_eds(eds: Path) -> None:
+    if not eds.is_file():
+        pytest.skip(f"{eds} not found: the public vendor EDS files (../shared/eds beside the "
+                    "repository, as CI has it) are not on this machine")
+
+
+def nanotec_cabinet(folder: Path, cycle_time: float = NANOTEC_CYCLE_TIME) -> Path:
+    path = folder / "nanotec.toml"
+    # a JSON string is a TOML basic string
+    path.write_text(NANOTEC_CABINET.format(eds=json.dumps(str(NANOTEC_EDS)),
+                                           cycle_time=cycle_time))
+    return path
+
+
+@pytest.fixture(scope="module")
+def nanotec_session(tmp_path_factory: pytest.TempPathFactory) -> Shell:
+    """sim-target serving the Nanotec EDS; doctor; demo --external 1 s; SIGTERM."""
+    require_shared_eds(NANOTEC_EDS)
+    d = tmp_path_factory.mktemp("nanotec")
+    cabinet = nanotec_cabinet(d)
+    cab = q(cabinet)
+    body = start_sim_target(d, cabinet) + 'if [ "$ready" = 1 ]; then\n'
+    body += command(d, "doctor", hil(f"doctor --cabinet {cab}"))
+    body += command(d, "demo", hil(f"demo --external --yes --cabinet {cab} --seconds 1"))
+    body += "fi\n" + stop_sim_target(d, "TERM")
+    return run_netns(body, d)
+
+
+def test_doctor_reads_the_nanotec_personality_of_another_process(nanotec_session: Shell) -> None:
+    """`hil doctor` against `hil sim-target` serving the vendor's EDS: the identity, modes,
+    units and static PDO mapping are the Nanotec's, read over SDO."""
+    shell = nanotec_session
+    out = shell.text("doctor.out")
+    assert shell.rc("doctor") == 0, shell.describe()
+    assert "(read over SDO; nothing written)" in out and "NOT READ" not in out, out
+    assert f"axis A1 (node 1), EDS {NANOTEC_EDS}:" in out, out
+    assert NANOTEC_IDENTITY in out, out
+    assert NANOTEC_MODES in out, out
+    assert "units: positions in 0.1 ° (0x60A8)" in out, out
+    # its own (static) mappings, read back from the drive
+    assert "TPDO2: enabled on 0x281, transmission type 255: position_actual/32" in out, out
+    m = re.search(r"commissioning: (\d+) SDO writes", out)
+    assert m and int(m.group(1)) > 0, out
+    assert "node 1 0x6060:00 = 8 (mode of operation CSP)" in out, out
+
+
+def test_demo_moves_the_nanotec_axis_and_disables_it(nanotec_session: Shell) -> None:
+    shell = nanotec_session
+    out = shell.text("demo.out")
+    assert shell.rc("demo") == 0, shell.describe()
+    assert "cabinet " in out and "nodes 1 (A1)" in out and "by ±0.1 rad and back" in out, out
+    assert "confirmed by --yes" in out, out
+    m = ENABLED.search(out)
+    assert m and int(m.group(1)) < 50, shell.describe()
+    m = MOVED.search(out)
+    assert m, shell.describe()
+    cycles, missing, malformed, worst_mdeg = (int(m.group(1)), int(m.group(2)),
+                                              int(m.group(3)), float(m.group(4)))
+    assert cycles == round(1.0 / NANOTEC_CYCLE_TIME), out
+    assert malformed == 0, out
+    assert missing <= MAX_MISSING_SHARE * NANOTEC_TPDOS_PER_CYCLE * cycles, out
+    # The axis moved: the demo sends ±0.1 rad (5730 mdeg) and back; on the ideal plant the
+    # drive reports each setpoint rounded to its 0.1° unit, so with every TPDO there the error
+    # is nonzero (the setpoints moved off the unit grid) and at most half a unit (the reported
+    # position followed). An axis that stood still would show ~5730 mdeg, no motion 0.
+    assert worst_mdeg > 0.0, out
+    if missing == 0:
+        assert worst_mdeg <= NANOTEC_UNIT_MDEG / 2 + 1e-3, out
+    else:
+        assert worst_mdeg < 5730.0, out
+    assert "disabled: all drives SWITCH ON DISABLED" in out, out
+
+
+def test_nanotec_sim_target_stops_cleanly_on_sigterm(nanotec_session: Shell) -> None:
+    check_sim_stopped(nanotec_session, min_syncs=round(1.0 / NANOTEC_CYCLE_TIME),
+                      first_line=NANOTEC_FIRST_LINE)
+
+
+# -- an external session, short: hil run --external against hil sim-target at 1 ms --------------
+
+EXTERNAL_TRACKER = "127.0.0.1:5555"  # loopback of the private namespace
+EXTERNAL_COMMAND_TIMEOUT = 120  # s; the session itself takes ~20 s wall
+EXTERNAL_SHELL_TIMEOUT = 160  # s
+# Two trials as short as they stay meaningful: the default path at 0.25 trials/s (a lap in 4 s,
+# the joints at most ~3.3 rad/s, below every velocity limit), one calibration iteration with a
+# short settle. The move to the path's start (~7.5 s) cannot be shortened from here.
+EXTERNAL_PLAN = """\
+name = "ci-external"
+[ilc]
+t_d = 0.05
+[calibration]
+settle_s = 0.5
+iterations = 1
+[[trial]]
+speed = 0.25
+[[trial]]
+speed = 0.25
+"""
+TABLE_HEAD = re.compile(r"^trial\s+λ̇ \(1/s\)\s+ILC\s+‖e‖∞ \(mm\)")
+TABLE_ROW = re.compile(r"^\s*(\d+)\s+([0-9.]+)\s+(on|off|frozen|\S+)\s+([0-9.]+)\s+([0-9.]+)\s")
+SESSION_END = re.compile(r"^(\d+) cycles in [0-9.]+ s wall \(.*\), (\d+) overruns$", re.M)
+CALIBRATED = re.compile(r"^calibration at λ = 0: TCP error ([0-9.]+) mm → ([0-9.]+) mm", re.M)
+
+
+def external_cabinet(folder: Path) -> Path:
+    """hil/cabinets/sim.toml (six axes, paper plant, 1 ms) on udp_multicast."""
+    text = (ROOT / "hil" / "cabinets" / "sim.toml").read_text()
+    for old, new in (('interface = "virtual"', 'interface = "udp_multicast"'),
+                     ('channel = "hil-sim"', 'channel = "239.74.163.2"')):
+        assert text.count(old) == 1, f"hil/cabinets/sim.toml has no single line {old!r}"
+        text = text.replace(old, new)
+    path = folder / "external1ms.toml"
+    path.write_text(text)
+    return path
+
+
+# A wall-clock drive faults when it handles no SYNC for 50 cycles, 50 ms at 1 ms. The virtual
+# drive also trips when its own process is descheduled that long while the SYNCs wait in its
+# socket (it ticks at processing time, not at reception: a 300 ms SIGSTOP of sim-target at 4 ms
+# faults every drive with EMCY 0x8700 although the master sent every SYNC). On a loaded 2-core
+# machine that happens now and then: a session stopped by exactly that is run once more.
+SYNC_LOST = "EMCY 0x8700 (sync controller)"
+
+
+def _external_attempt(d: Path) -> Shell:
+    cabinet = external_cabinet(d)
+    plan = d / "plan.toml"
+    plan.write_text(EXTERNAL_PLAN)
+    cab = q(cabinet)
+    body = start_sim_target(d, cabinet, f" --tracker {EXTERNAL_TRACKER}")
+    body += 'if [ "$ready" = 1 ]; then\n'
+    body += command(d, "run", hil(f"run --external --yes --cabinet {cab} --plan {q(plan)} "
+                                  f"--trials 2 --tracker-listen {EXTERNAL_TRACKER} "
+                                  f"--log {q(d / 'session.mcap')}"),
+                    timeout=EXTERNAL_COMMAND_TIMEOUT)
+    body += "fi\n" + stop_sim_target(d, "TERM")
+    return run_netns(body, d, timeout=EXTERNAL_SHELL_TIMEOUT)
+
+
+@pytest.fixture(scope="module")
+def external_session(tmp_path_factory: pytest.TempPathFactory) -> Shell:
+    """sim-target (paper plant, virtual tracker) ; hil run --external --yes, 2 trials; SIGTERM."""
+    from drivers.cabinet_file import load_cabinet
+
+    d = tmp_path_factory.mktemp("external")
+    config = load_cabinet(external_cabinet(d))
+    assert config.bus.cycle_time == 0.001 and config.node_ids == NODES, config.bus
+    assert {a.plant for a in config.axes} == {"paper"}, [a.plant for a in config.axes]
+    shell = _external_attempt(d)
+    if shell.rc("run") == 1 and SYNC_LOST in shell.text("run.out"):
+        first = shell.text("run.out")
+        stop = next((line for line in first.splitlines() if "stopped at" in line), SYNC_LOST)
+        warnings.warn(f"external session stopped by a SYNC loss (host stall), run again: {stop}",
+                      stacklevel=1)
+        shell = _external_attempt(tmp_path_factory.mktemp("external_again"))
+    return shell
+
+
+def table_rows(out: str) -> list[tuple[str, ...]]:
+    """The rows of the per-trial table that follows its header line."""
+    lines = out.splitlines()
+    start = next((i for i, line in enumerate(lines) if TABLE_HEAD.match(line)), None)
+    assert start is not None, out
+    rows = []
+    for line in lines[start + 1:]:
+        m = TABLE_ROW.match(line)
+        if not m:
+            break
+        rows.append(m.groups())
+    return rows
+
+
+@pytest.mark.timeout(2 * EXTERNAL_SHELL_TIMEOUT + 30)
+def test_external_session_runs_two_trials_on_the_tracker(external_session: Shell) -> None:
+    """The short form of the acceptance's external session: the arm goes to the start, is
+    calibrated on the tracker, runs two trials; the table's figures come from the tracker and
+    say so, and the overruns are counted (not judged: this machine is not real-time)."""
+    shell = external_session
+    out = shell.text("run.out")
+    assert shell.rc("run") == 0, shell.describe()
+    assert "hil run --external will move an external cabinet:" in out, out
+    assert "confirmed by --yes" in out, out
+    assert "SYNC every 1 ms on the wall clock" in out, out
+    assert "move to the path's start:" in out, out
+    m = CALIBRATED.search(out)
+    assert m, out
+    for trial in (0, 1):
+        assert re.search(rf"^  trial {trial}: λ̇ 0\.25 ", out, re.M), out
+    rows = table_rows(out)
+    assert [r[0] for r in rows] == ["0", "1"], out
+    assert all(r[1] == "0.25" and r[2] == "on" for r in rows), out
+    assert "figures from the tracker" in out and "no ground truth" in out, out
+    m = SESSION_END.search(out)
+    assert m and int(m.group(1)) > 0, out  # the overrun count, whatever it is
+    assert "session log: " in out and "dropped: 0 cycle records" in out, out
+
+
+@pytest.mark.timeout(2 * EXTERNAL_SHELL_TIMEOUT + 30)
+def test_external_session_log_has_the_trials_from_the_tracker(external_session: Shell) -> None:
+    from hil.log.report import read_report
+    from hil.metrics import Source
+
+    shell = external_session
+    assert shell.rc("run") == 0, shell.describe()
+    report = read_report(shell.dir / "session.mcap")
+    trials = report.trials
+    assert [t.index for t in trials] == [0, 1], trials
+    assert all(t.complete and t.speed == 0.25 for t in trials), trials
+    assert all(t.source == Source.TRACKER for t in trials), trials
+    assert report.cycles > 0
+    # the table printed the same figures that /hil/trial holds
+    rows = table_rows(shell.text("run.out"))
+    for t, row in zip(trials, rows, strict=True):
+        assert row[3] == f"{t.max_mm:.3f}", (row, t)
+        assert 0.0 < t.rms_mm <= t.max_mm, t
+
+
+@pytest.mark.timeout(2 * EXTERNAL_SHELL_TIMEOUT + 30)
+def test_external_sim_target_ran_the_tracker_and_stops_cleanly(external_session: Shell) -> None:
+    shell = external_session
+    sim_out = shell.text("sim.out")
+    m = re.search(r"virtual tracker sent (\d+) datagrams to " + re.escape(EXTERNAL_TRACKER),
+                  sim_out)
+    assert m and int(m.group(1)) > 0, shell.describe()
+    check_sim_stopped(shell, min_syncs=1000)

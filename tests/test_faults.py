@@ -8,6 +8,7 @@ counted, tracker trouble that pauses learning and is learned past, and a log wit
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -286,3 +287,55 @@ def test_the_tpdo_loss_a_session_bridges_is_the_cabinet_files(
         parse_fault_arg("tpdo_loss@0:0.1,node=2,cycles=5"),), say=lambda _: None)
     assert result.stopped is None and result.trials[0].complete  # 5 < 6: bridged
     assert [e.kind for e in result.events] == ["bus"]
+
+
+# -- recovery -----------------------------------------------------------------------------------
+
+
+def test_a_node_that_cannot_confirm_rest_is_never_reset(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A dead node cannot confirm that it took the quick stop: the recovery is refused, no node
+    is reset (no enabling after the stop), and the session ends with the stop, saying why."""
+    log = tmp_path / "s.mcap"
+    (tmp_path / "two.toml").write_text(
+        'name = "two"\n[ilc]\nt_d = 0.05\n[calibration]\nenabled = false\n'
+        '[[trial]]\nspeed = 0.12\n[[trial]]\nspeed = 0.12\n')
+    code = main(["run", "--plan", str(tmp_path / "two.toml"), "--log", str(log),
+                 "--fault", "node_death@0:0.1,node=4", "--recover", "1"])
+    out = capsys.readouterr()
+    assert code == 1, out.err
+    assert "recovering from" not in out.out and "recovery refused" in out.out
+    assert "quick stop: not confirmed by J4" in out.out
+    (line,) = [s for s in out.err.splitlines() if s.startswith("hil run: stopped at")]
+    assert "node 4" in line or "0x184" in line, line
+    assert ("not recovered: the quick stop was not confirmed (not confirmed by J4), and a node "
+            "not confirmed at rest is never reset" in line)
+    assert "the drives did not all report rest within 2 s" in line
+    cycles = read_log(log, {"/hil/cycle": CYCLE})[0]["/hil/cycle"]
+    trial = cycles["trial"]
+    stop = int(np.flatnonzero(trial == -3)[0])
+    assert set(trial[stop:].tolist()) == {-3}  # the quick stop, and nothing after it
+    assert (np.diff(cycles["cycle"].astype(np.int64)) == 1).all()
+
+
+def test_a_confirmed_stop_is_recovered_and_the_arm_moved_back_to_the_start(
+        cabinet, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A drive fault: quick stop confirmed, every node recommissioned, the joint move back to
+    the path's start (phase −4, the move before the calibration's), the next trial."""
+    log = tmp_path / "s.mcap"
+    lines: list[str] = []
+    result = run_embedded(cabinet, SessionOptions(plan(2), log=log, recover=1),
+                          faults=(parse_fault_arg("drive_fault@0:0.3,node=3,code=0x2310"),),
+                          say=lines.append)
+    assert result.stopped is None, (result.stopped, lines)
+    (recovery,) = result.recoveries
+    assert recovery.halted_s > recovery.stopped_s and "0x2310" in recovery.cause
+    assert [t.complete for t in result.trials] == [False, True]
+    assert any(s.startswith("move to the path's start: ") and "peak 0.250 rad/s" in s
+               for s in lines), lines
+    cycles = read_log(log, {"/hil/cycle": CYCLE})[0]["/hil/cycle"]
+    phases = [int(k) for k, _ in itertools.groupby(cycles["trial"].tolist())]
+    assert phases == [-2, 0, -3, -2, -4, 1]
+    back = cycles[cycles["trial"] == -4]
+    assert np.abs(back["qd"]).max() < 1.2 * 0.25 and np.abs(back["qd"][-1]).max() < 1e-2
+    assert (np.diff(cycles["cycle"].astype(np.int64)) == 1).all()

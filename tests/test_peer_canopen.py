@@ -373,6 +373,61 @@ def test_canopen_p402_state_machine_and_csp_motion(canopen_master: CanopenMaster
     assert drive.fault is None
 
 
+def test_canopen_pauses_sync_and_the_drive_faults_only_if_0x1006_is_set(
+        canopen_master: CanopenMaster) -> None:
+    """CiA 301 reads 0x1006 = 0 as "not used", and the drive's SYNC watchdog with it (as
+    CANopenNode supervises SYNC only then): canopen's p402, which never writes 0x1006, may pause
+    SYNC with the drive enabled. With 0x1006 set, the pause faults the drive after
+    ``sync_timeout_cycles`` (50) periods of 0x1006."""
+    node, drive = canopen_master.node, canopen_master.drive
+    assert node.sdo[0x1006].raw == 0
+    node.setup_402_state_machine()
+    canopen_master.start_cyclic()
+    node.state = "OPERATION ENABLED"
+    assert drive.state == State.OPERATION_ENABLED
+    canopen_master.stop_sync()  # the RPDO keeps flowing: the cabinet ticks its drives
+    time.sleep(50 * PERIOD + 0.3)
+    assert drive.fault is None and drive.state == State.OPERATION_ENABLED
+    assert drive.sync_timeout_ns is None
+
+    node.sdo[0x1006].raw = round(PERIOD * 1e6)
+    assert drive.sync_timeout_ns == 50 * round(PERIOD * 1e9)
+    canopen_master.network.sync.start(PERIOD)
+    assert node.tpdo[1].wait_for_reception(1.0) is not None
+    logged = len(node.emcy.log)
+    canopen_master.network.sync.stop()
+    wait_until(lambda: any(e.code == 0x8700 for e in node.emcy.log[logged:]), "EMCY 0x8700",
+               timeout=3.0)
+    assert drive.fault is not None and drive.fault[1] == "SYNC lost"
+
+
+def test_a_stalled_cabinet_handles_the_syncs_it_missed_before_its_watchdog(
+        canopen_master: CanopenMaster) -> None:
+    """The sim-target process descheduled for longer than the SYNC timeout while the master
+    keeps SYNC going: on waking, the cabinet handles what queued (the SYNCs in it) before it
+    checks its drives' timers, as a real drive has handled them as they came: no fault."""
+    node, drive, cabinet = canopen_master.node, canopen_master.drive, canopen_master.cabinet
+    node.sdo[0x1006].raw = round(PERIOD * 1e6)  # the SYNC watchdog on: 50 periods
+    node.setup_402_state_machine()
+    canopen_master.start_cyclic()
+    node.state = "OPERATION ENABLED"
+    assert drive.state == State.OPERATION_ENABLED and drive.sync_timeout_ns is not None
+    receive, stalls = cabinet.bus.recv, []
+
+    def stalled(timeout: float | None = None) -> can.Message | None:
+        msg = receive(timeout)
+        if not stalls and msg is not None and msg.arbitration_id != 0x80:
+            # received, then descheduled before handling it: SYNCs queue meanwhile
+            stalls.append(drive.counters.syncs)
+            time.sleep(drive.sync_timeout_ns / 1e9 + 0.3)
+        return msg
+
+    cabinet.bus.recv = stalled  # type: ignore[method-assign]
+    wait_until(lambda: bool(stalls) and drive.counters.syncs > stalls[0] + 60,
+               "the cabinet serving again", timeout=5.0)
+    assert drive.fault is None and drive.state == State.OPERATION_ENABLED, drive.fault
+
+
 def test_canopen_receives_emcy_and_resets_the_fault(canopen_master: CanopenMaster) -> None:
     node, drive = canopen_master.node, canopen_master.drive
     node.setup_402_state_machine()
@@ -521,6 +576,11 @@ def peer_session() -> Iterator[Callable[..., PeerSession]]:
             stack.callback(network.disconnect)
             peer = CanopenLocalDrive(network, PEER, cabinet.eds_path(cabinet.axes[0]),
                                      start_position=START_COUNTS)
+            if lockstep:
+                # The peer steps on SYNC: it declares itself SYNC-clocked, as a virtual drive of
+                # a "sync" cabinet does (0x5FF0 = 1), which the master asks before lock-step.
+                peer.node.add_read_callback(
+                    lambda index, subindex, od: 1 if index == 0x5FF0 else None)
             peer.power_on()
             stack.callback(lambda: assert_no_errors(peer))
             master_bus = open_bus(channel)
@@ -551,7 +611,7 @@ def test_our_master_commissions_and_drives_a_canopen_local_node(
 
     # canopen's SDO server stored exactly what the plan wrote (the last write of each object)
     final: dict[tuple[int, int], int] = {}
-    for write in commissioning_writes(cabinet, axis_layouts(cabinet)):
+    for write in commissioning_writes(cabinet, axis_layouts(cabinet)).writes:
         final[(write.index, write.subindex)] = write.value
     for (index, sub), value in final.items():
         assert peer.node.sdo.get_variable(index, sub).raw == value, f"0x{index:04X}:{sub:02X}"
@@ -573,7 +633,6 @@ def test_our_master_commissions_and_drives_a_canopen_local_node(
     assert peer.state == State.OPERATION_ENABLED
     ex = master.exchange
     assert ex is not None
-    axis = cabinet.axes[0]
     assert ex.inputs[POSITION_ACTUAL][0] == START_COUNTS
     q0 = master.positions()[0]
 
@@ -587,7 +646,7 @@ def test_our_master_commissions_and_drives_a_canopen_local_node(
             assert ex.inputs[VELOCITY_ACTUAL][0] == round((sent[-1] - sent[-2]) / CYCLE), k
         target = q0 + 0.3 * math.sin(2 * math.pi * k / 200)
         master.set_targets([target])
-        sent.append(axis.to_counts(target))
+        sent.append(master.units[0].position(target))
         master.send()
     master.collect()
     assert ex.inputs[POSITION_ACTUAL][0] == sent[-1] == peer.position

@@ -16,6 +16,8 @@ from hil.cli import builtin_cabinet
 from hil.embedded import EmbeddedRig, plan_faults
 from hil.experiment import parse_experiment
 from hil.ilc_table import load_table
+from hil.log.report import format_report, read_report
+from hil.metrics import Source
 from hil.rig import ExternalRig
 from hil.session import run_session
 from hil.session_setup import SessionOptions, prepare_session
@@ -65,7 +67,9 @@ def test_a_session_runs_on_an_external_rig(tmp_path: Path) -> None:
         send.sender.close()
     assert result.stopped is None and not result.interrupted, (result.events, lines)
     (trial,) = result.trials
-    assert trial.complete and trial.position.size == 0  # no truth: no figures
+    # no ground truth: the figures come from the tracker (position) and the encoders
+    assert trial.complete and trial.source == Source.TRACKER and trial.position.size > 2000
+    assert 0.1 < trial.max_mm < 20.0 and trial.max_mdeg > 0
     assert result.notes == [] and sim.error is None
     assert result.tracker["rx_samples"] > 4000 and result.tracker["kf_accepted"] > 4000, \
         result.tracker
@@ -80,6 +84,9 @@ def test_a_session_runs_on_an_external_rig(tmp_path: Path) -> None:
     assert counts["/hil/cycle"] > 4000
     assert not any(n for t, n in counts.items() if t.startswith("/sim/")), counts
     assert meta["plant"] == "real" and meta["embedded"] == "False"
+    report = read_report(log)
+    assert [t.source for t in report.trials] == [Source.TRACKER]
+    assert "figures from the tracker (position) and the motor encoders" in format_report(report)
     rig.close()  # again: nothing happens
 
 

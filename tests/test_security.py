@@ -267,7 +267,7 @@ def check_master_frames(frames: list[can.Message], cabinet: CabinetConfig) -> di
     nodes = set(cabinet.node_ids)
     rpdo_ids = {codec.cob_id for codec in master_codecs(cabinet)[0]}
     listed = {(w.node_id, w.index, w.subindex)
-              for w in commissioning_writes(cabinet, axis_layouts(cabinet))}
+              for w in commissioning_writes(cabinet, axis_layouts(cabinet)).writes}
     counts = {"nmt": 0, "sync": 0, "rpdo": 0, "sdo": 0, "heartbeat": 0}
     written: set[tuple[int, int, int]] = set()
     for msg in frames:
@@ -363,7 +363,7 @@ def test_the_master_talks_only_to_its_cabinet(fd: bool) -> None:
 
 def test_the_wire_check_rejects_what_the_master_must_not_send() -> None:
     cabinet = make_cabinet(2)
-    plan = commissioning_writes(cabinet, axis_layouts(cabinet))
+    plan = commissioning_writes(cabinet, axis_layouts(cabinet)).writes
     good = []
     for w in plan:  # the whole list, as expedited downloads of 4 bytes
         good.append(can.Message(arbitration_id=cob.sdo_rx(w.node_id), is_extended_id=False,

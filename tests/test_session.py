@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -239,3 +240,62 @@ def test_drive_placement_end_to_end(tmp_path: Path) -> None:
     # Q-filter (45 intervals) reaches in from both sides only
     assert np.all(u[50:550] == 0.0)
     assert np.abs(u[1000:]).max() > 1e-5
+
+
+#: calibration, then one fast trial
+MOVE_PLAN = PLAN.replace('"two-fast"', '"from-elsewhere"').replace(
+    "[[trial]]\nspeed = 0.12\n[[trial]]\nspeed = 0.12\n", "[[trial]]\nspeed = 0.2\n")
+
+
+def test_the_session_moves_an_arm_that_is_elsewhere_to_the_start_then_calibrates(
+        tmp_path: Path) -> None:
+    """The arm starts 0.2 rad away on J1 (and less on the others): a joint move at most 0.25
+    rad/s to the path's start, logged as phase −4 between the enabling and the calibration;
+    then the calibration and a whole trial, as from the start. The embedded rig of a session
+    starts the arm at the path's start: no move, and a line saying so."""
+    from hil.cycle_record import Phase
+    from hil.embedded import EmbeddedRig, session_tracker
+    from hil.motion import AT_START_RAD, MOVE_RAD_S
+    from hil.session import run_session
+    from hil.session_setup import prepare_session
+
+    (tmp_path / "plan.toml").write_text(MOVE_PLAN)
+    log = tmp_path / "s.mcap"
+    lines: list[str] = []
+    session = prepare_session(load_cabinet(builtin_cabinet()),
+                              SessionOptions(load_experiment(tmp_path / "plan.toml"), log=log),
+                              say=lines.append)
+    away = np.array([0.2, -0.1, 0.08, 0.15, -0.1, 0.12])
+    rig = EmbeddedRig(session.cabinet, start=list(session.start + away),
+                      tracker=session_tracker(1))
+    res = run_session(session, rig)
+    assert res.stopped is None and res.calibration is not None, (res.stopped, lines)
+    (trial,) = res.trials
+    assert trial.complete and trial.max_mm < 20.0, format_table(res.trials)
+    move = next(line for line in lines if line.startswith("move to the path's start"))
+    assert re.match(r"move to the path's start: 11\.\d\d° on J1 at most, peak 0\.250 rad/s",
+                    move), move
+    assert lines.index(move) < next(i for i, line in enumerate(lines)
+                                    if line.startswith("calibration at"))
+    topics, _ = read_log(log)
+    every = topics["/hil/cycle"]
+    phases = list(dict.fromkeys(c.trial for c in every))
+    assert phases == [Phase.ENABLING, Phase.TO_START, Phase.CALIBRATION, 0]
+    moving = [c for c in every if c.trial == Phase.TO_START]
+    assert len(moving) == pytest.approx((1.875 * 0.2 / MOVE_RAD_S + 2 * 0.5) / 1e-3, abs=20)
+    assert max(np.abs(c.qd).max() for c in moving) < 1.2 * MOVE_RAD_S
+    assert np.abs(np.asarray(moving[0].q) - (session.start + away)).max() < 0.01
+    assert np.abs(np.asarray(moving[-1].q) - session.start).max() < AT_START_RAD
+    numbers = np.array([c.cycle for c in every if c.trial != Phase.ENABLING])
+    assert np.all(np.diff(numbers) == 1)
+
+
+def test_an_arm_at_the_start_is_not_moved(learned: Learned) -> None:
+    from hil.motion import AT_START_RAD
+
+    (line,) = [s for s in learned.lines if s.startswith("move to the path's start")]
+    assert line.startswith("move to the path's start: none, the arm is there (every joint "
+                           f"within {AT_START_RAD * 1e3:g} mrad")
+    assert learned.result.log is not None
+    topics, _ = read_log(learned.result.log.path)
+    assert not any(c.trial == -4 for c in topics["/hil/cycle"])

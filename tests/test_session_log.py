@@ -270,3 +270,38 @@ def test_the_recorder_packs_what_the_fields_mean(tmp_path: Path) -> None:
         np.testing.assert_array_equal(t.position, x_r + 1)
         w, xyz = t.orientation[0], np.asarray(t.orientation[1:])
         np.testing.assert_allclose(pin.Quaternion(w, *xyz).toRotationMatrix(), rot, atol=1e-12)
+
+
+def test_a_log_of_an_older_layout_still_reads(tmp_path: Path) -> None:
+    """/hil/trial gained ``source`` at its end: a log written before reads with the field zero
+    (not said), a message of no published layout is still refused."""
+    from mcap.writer import Writer
+
+    from drivers.errors import ConfigError
+    from hil.log.records import CDR_HEADER, TRIAL
+    from hil.log.report import read_log
+    from hil.metrics import Source
+
+    record = np.zeros((), TRIAL.dtype)
+    record["index"], record["max_mm"], record["cycles"] = 3, 1.25, 900
+    old = record.tobytes()[:TRIAL.dtype.fields["source"][1]]  # the layout up to `cycles`
+
+    def write_trials(path: Path, *bodies: bytes) -> Path:
+        with open(path, "wb") as f:
+            writer = Writer(f)
+            writer.start()
+            schema = writer.register_schema(TRIAL.name, "ros2msg", TRIAL.schema.encode())
+            channel = writer.register_channel("/hil/trial", "cdr", schema)
+            for body in bodies:
+                writer.add_message(channel, log_time=1, data=CDR_HEADER + body, publish_time=1)
+            writer.finish()
+        return path
+
+    path = write_trials(tmp_path / "old.mcap", old, record.tobytes())
+    trials = read_log(path, {"/hil/trial": TRIAL})[0]["/hil/trial"]
+    assert trials["index"].tolist() == [3, 3] and trials["max_mm"].tolist() == [1.25, 1.25]
+    assert trials["source"].tolist() == [Source.NOT_SAID, Source.NOT_SAID]
+    assert TRIAL.prefix_sizes() == {len(old), TRIAL.dtype.itemsize}
+    bad = write_trials(tmp_path / "bad.mcap", old[:8])
+    with pytest.raises(ConfigError, match="is not a hil/msg/Trial"):
+        read_log(bad, {"/hil/trial": TRIAL})

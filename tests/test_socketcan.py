@@ -19,6 +19,7 @@ socketcan options the code offers and where they are exercised:
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -195,6 +196,17 @@ def test_sim_target_and_master_in_two_processes_on_vcan1(tmp_path: Path) -> None
     lines += [f'[[axis]]\nname = "J{i}"\nnode_id = {i}' for i in (1, 2, 3)]
     config = tmp_path / "vcan1.toml"
     config.write_text("\n".join(lines) + "\n")
+    first, demo = _demo_against_sim_target(config)
+    assert "hil sim-target:" in first, first
+    assert demo.returncode == 0, demo.stdout + demo.stderr
+    assert "OPERATION ENABLED after 3 cycles" in demo.stdout
+    assert "moved: 50 cycles, missing TPDOs 0, malformed frames 0" in demo.stdout
+
+
+def _demo_against_sim_target(config: Path) -> tuple[str, subprocess.CompletedProcess[str]]:
+    """``hil sim-target --clock sync`` serving ``config``, and ``hil demo --external`` lock-step
+    against it (0.2 s) in another process; sim-target must then stop cleanly on SIGTERM.
+    Returns sim-target's first line and the demo's result."""
     hil = [sys.executable, "-m", "hil.cli"]
     sim = subprocess.Popen([*hil, "sim-target", "--cabinet", str(config), "--clock", "sync"],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -202,18 +214,52 @@ def test_sim_target_and_master_in_two_processes_on_vcan1(tmp_path: Path) -> None
     try:
         assert sim.stdout is not None
         first = sim.stdout.readline()
-        assert "hil sim-target:" in first, first
-        demo = subprocess.run([*hil, "demo", "--external", "--clock", "lockstep", "--cabinet",
-                               str(config), "--seconds", "0.2"], capture_output=True,
+        demo = subprocess.run([*hil, "demo", "--external", "--yes", "--clock", "lockstep",
+                               "--cabinet", str(config), "--seconds", "0.2"], capture_output=True,
                               text=True, cwd=ROOT, timeout=600)
-        assert demo.returncode == 0, demo.stdout + demo.stderr
-        assert "OPERATION ENABLED after 3 cycles" in demo.stdout
-        assert "moved: 50 cycles, missing TPDOs 0, malformed frames 0" in demo.stdout
         os.kill(sim.pid, signal.SIGTERM)
         rest, _ = sim.communicate(timeout=120)
         assert sim.returncode == 0, rest
-        assert "stopped cleanly" in rest
+        assert "stopped cleanly" in rest, rest
     finally:
         if sim.poll() is None:
             os.killpg(sim.pid, signal.SIGKILL)
             sim.wait()
+    return first, demo
+
+
+# The public vendor EDS files beside the repository (../shared/eds, as CI has it); never copied
+# into the repository.
+NANOTEC_EDS = ROOT.parent / "shared" / "eds" / "nanotec_C5-E-2-09.eds"
+
+
+def test_nanotec_personality_moved_by_a_master_in_another_process_on_vcan1(
+        tmp_path: Path) -> None:
+    """`hil sim-target` serving the Nanotec C5-E-2-09 EDS (its static PDOs, its 0.1° position
+    unit) on vcan1, and `hil demo --external` in another process: the axis is commissioned from
+    what the drive has, moved and disabled; lock-step across the processes, as above."""
+    _require(CLASSIC_CHANNEL, False)
+    if not NANOTEC_EDS.is_file():
+        pytest.skip(f"{NANOTEC_EDS} not found: the public vendor EDS files (../shared/eds "
+                    "beside the repository, as CI has it) are not on this machine")
+    lines = ['[bus]', 'interface = "socketcan"', f'channel = "{CLASSIC_CHANNEL}"',
+             "bitrate = 1_000_000", "cycle_time = 0.004", "[timeouts]"]
+    lines += [f"{k} = {v}" for k, v in env_timeouts().items()]
+    lines += ['[[axis]]', 'name = "A1"', 'node_id = 1', f'eds = "{NANOTEC_EDS}"',
+              'mode = "csp"', 'gear_ratio = 1.0', 'counts_per_rev = 4096', 'rated_torque = 0.5',
+              'plant = "ideal"']
+    config = tmp_path / "nanotec-vcan1.toml"
+    config.write_text("\n".join(lines) + "\n")
+    first, demo = _demo_against_sim_target(config)
+    assert "hil sim-target: 1 virtual CiA 402 drives (nodes 1) on socketcan:vcan1" in first, first
+    out = demo.stdout + demo.stderr
+    assert demo.returncode == 0, out
+    assert "nodes 1 (A1)" in out and "by ±0.1 rad and back" in out, out
+    assert "OPERATION ENABLED after 3 cycles" in demo.stdout, out
+    m = re.search(r"moved: 50 cycles, missing TPDOs 0, malformed frames 0, worst tracking "
+                  r"error ([0-9.]+) mdeg", demo.stdout)
+    assert m, out
+    # the axis moved 0.1 rad and back: the drive reports each setpoint rounded to its 0.1°
+    # unit (0x60A8), so the error is nonzero and at most half a unit (50 mdeg)
+    assert 0.0 < float(m.group(1)) <= 50.0 + 1e-3, out
+    assert "disabled: all drives SWITCH ON DISABLED" in demo.stdout, out

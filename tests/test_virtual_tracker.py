@@ -88,7 +88,7 @@ def test_tracker_timestamps_follow_offset_and_drift() -> None:
 
 
 def test_noise_std_and_sigma_at_a_known_distance() -> None:
-    cfg = TrackerConfig(tracker_position_m=(0.0, 0.0, 0.0))
+    cfg = TrackerConfig()  # the tracker at the base's origin
     truth = np.array([3.0, 0.0, 0.0])  # 3 m: σ = 7.5 µm + 3 µm/m · 3 m = 16.5 µm
     got = samples(run(VirtualTracker(cfg), 20.0, step_ns=10 * MS, position=lambda t: truth))
     err = np.array([s.position for s in got]) - truth

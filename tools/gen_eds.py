@@ -12,7 +12,9 @@ Wire units (documented in the README):
 - torque 0x6071/0x6077/0x60B2/0x6072: per mille of the motor rated torque 0x6076 (mN·m)
 
 Manufacturer objects: 0x2010 servo loop gains (REAL32: position 1/s, velocity N·m·s/rad, velocity
-integral N·m/rad, link side), 0x2100 safe torque off active (UNSIGNED8, 0/1).
+integral N·m/rad, link side), 0x2100 safe torque off active (UNSIGNED8, 0/1), 0x5FF0 virtual
+cabinet clock (UNSIGNED8, ro: 1 = SYNC-clocked lock-step, 0 = wall clock; every virtual drive
+has it, whatever its EDS: sim_target/factory.py).
 """
 
 from __future__ import annotations
@@ -115,6 +117,11 @@ def objects() -> list[Obj]:
             Var("Position loop gain", R32, "rw", "20.0"),
             Var("Velocity loop proportional gain", R32, "rw", "1.0"),
             Var("Velocity loop integral gain", R32, "rw", "0.0")]),
+        # Manufacturer object: how the virtual cabinet clocks its drives. 1: SYNC-clocked
+        # lock-step (the drive's time advances only by SYNC), 0: the wall clock, as a real
+        # drive. The drive sets it at power on from its cabinet's clock; a master asked to run
+        # lock-step reads it and refuses a drive that does not say 1.
+        var(0x5FF0, "Virtual cabinet clock", U8, "ro", "0"),
         var(0x603F, "Error code", U16, "ro", "0", pdo=True),
         var(0x6040, "Controlword", U16, "rw", "0", pdo=True),
         var(0x6041, "Statusword", U16, "ro", "0", pdo=True),

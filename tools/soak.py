@@ -84,8 +84,9 @@ def _draw(rng: random.Random, nodes: list[int]) -> tuple[str, dict[str, float | 
         "sync_loss": {"cycles": rng.choice([1, 2, 10])},
         "corrupt_frame": {"node": node},
         "drive_fault": {"node": node, "code": rng.choice([0x2310, 0x8611, 0x3210, 0x4310])},
-        "nmt_change": {"node": node, "state": rng.choice(["pre-operational", "stopped",
-                                                          "reset"])},
+        # (not "stopped": a node in NMT STOPPED answers no SDO, so it cannot confirm rest, and a
+        # node not confirmed at rest is never reset)
+        "nmt_change": {"node": node, "state": rng.choice(["pre-operational", "reset"])},
         "collision": {"joint": rng.choice([1, 2, 3]), "torque_nm": rng.choice([-3000, 3000]),
                       "duration_s": 0.1},
         "beam_break": {"duration_s": round(rng.uniform(0.05, 1.0), 3)},

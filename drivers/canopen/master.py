@@ -24,14 +24,23 @@ from can.typechecking import CanFilter
 
 from drivers.cabinet import AxisConfig, CabinetConfig, Mode
 from drivers.canopen import cob, nmt
+from drivers.canopen.bring_up import (
+    check_lockstep,
+    check_static_mappings,
+    read_profiles,
+    unconfirmed_modes,
+)
 from drivers.canopen.bus import open_bus
-from drivers.canopen.cia402 import State, decode_state
+from drivers.canopen.cia402 import Command, State, apply_command, decode_state
 from drivers.canopen.commissioning import commissioning_writes
 from drivers.canopen.cyclic import CycleStatus, CyclicExchange
 from drivers.canopen.datatypes import DataType
+from drivers.canopen.doctor import error_lines
+from drivers.canopen.drive_profile import DriveProfile
 from drivers.canopen.drive_proxy import DriveProxy, ProxyStatus
 from drivers.canopen.emcy import Emcy
 from drivers.canopen.emcy import describe as describe_emcy
+from drivers.canopen.guarding import GUARD_TIME, NodeGuarding
 from drivers.canopen.layout import axis_layouts, master_codecs
 from drivers.canopen.network import BusEvent, Network
 from drivers.canopen.objects import (
@@ -49,11 +58,14 @@ from drivers.canopen.objects import (
 )
 from drivers.canopen.pacing import LockstepClock, PacedClock
 from drivers.canopen.sdo import SdoClient
+from drivers.canopen.units import AxisUnits
 from drivers.errors import ConfigError, DriveError, DriveTimeoutError, HilError
 
 log = logging.getLogger(__name__)
 
 CIA402_PROFILE = 0x0192  # device type 0x1000, low word: device profile 402
+#: A joint slower than this (rad/s, link side) is at rest (the end of a quick stop).
+REST_RAD_S = 2e-3
 
 
 @dataclass
@@ -102,14 +114,24 @@ class Master:
         self._closed = False
         self._reported: set[int] = set()
         self.initial_faults: dict[int, str] = {}
+        #: each axis' drive as it reported itself, its units, and what commissioning noted
+        #: (set by :meth:`configure`)
+        self.profiles: list[DriveProfile] = []
+        self.units: list[AxisUnits] = []
+        self.notes: list[str] = []
+        #: the drives supervised by node guarding instead of heartbeats (set by configure)
+        self.guarding: NodeGuarding | None = None
 
     # -- lifecycle ------------------------------------------------------------------------------
     def configure(self, *, reset: bool = True) -> None:
         """Open the bus, reset and identify every node, commission it. Raises on any failure.
 
-        The commissioning writes are built (and their values checked) before the bus is opened: a
-        bad configuration is refused with nothing sent."""
-        writes = commissioning_writes(self.cabinet, axis_layouts(self.cabinet))
+        The commissioning writes are built (and their values checked) from the drives' EDS files
+        before the bus is opened: a bad configuration is refused with nothing sent. They are
+        built again from what each drive reports of itself (identity, modes, units: refused
+        before anything is written if it is not what the file says), and written."""
+        layouts = axis_layouts(self.cabinet)
+        commissioning_writes(self.cabinet, layouts)
         if self._bus is None:
             self._bus = open_bus(self.cabinet.bus)
         if self.cabinet.bus.filter:
@@ -122,10 +144,20 @@ class Master:
             self.reset_nodes()
         for axis in self.axes:
             self._identify(axis)
+        if isinstance(self.clock, LockstepClock):
+            check_lockstep(self.cabinet, self.sdo)
+        self.profiles = read_profiles(self.cabinet, self.sdo)
         self.initial_faults = self._read_faults()
-        for write in writes:
+        commissioning = commissioning_writes(self.cabinet, layouts, self.profiles)
+        self.notes = commissioning.notes
+        net = self.network
+        self.guarding = NodeGuarding(commissioning.guarded(), self.clock.now_ns, net.bus.send)
+        net.heartbeat_nodes = commissioning.heartbeat_producers() - self.guarding.nodes
+        for write in commissioning.writes:
             self.sdo[write.node_id].write(write.index, write.subindex, write.data_type,
                                           write.value)
+        check_static_mappings(layouts, self.sdo)
+        self.units = [p.units for p in self.profiles]
         log.info("commissioned %d drives", len(self.axes))
 
     def reset_nodes(self) -> None:
@@ -180,6 +212,9 @@ class Master:
         self.proxies = [DriveProxy(a.node_id, transition_timeout_cycles=t.transition_cycles)
                         for a in self.axes]
         net.on_emcy(self._on_emcy)
+        if self.guarding is not None:
+            for n in self.guarding.nodes:
+                net.on_error_control(n, self.guarding.answer)
         out = self.exchange.outputs
         for i, counts in enumerate(start):
             assert isinstance(counts, int)
@@ -189,22 +224,30 @@ class Master:
         for n in self.cabinet.node_ids:
             net.send_nmt(nmt.NmtCommand.START, n)
         net.heartbeats.arm(self.clock.now_ns())
+        if self.guarding is not None:
+            self.guarding.start()
         self._active = True
         self.send()
 
     def shutdown(self, *, disable_cycles: int = 200, silent_cycles: int = 5) -> None:
-        """Disable the drives, return the nodes to PRE-OPERATIONAL, close the bus. Idempotent.
+        """Stop the drives, disable them, return the nodes to PRE-OPERATIONAL, close the bus.
+        Idempotent.
 
-        A drive in FAULT is left in FAULT (its reason stays visible; nothing resets it). The
-        disable phase ends after ``disable_cycles``, or after ``silent_cycles`` cycles in a row
-        in which no TPDO arrived (the cabinet is gone).
+        A drive that is enabled is quick-stopped first (its 0x605A/0x6085 ramp) and waited for
+        until it is at rest (:meth:`quick_stop`): Disable voltage on a moving arm would let it
+        coast. A drive in FAULT is left in FAULT (its reason stays visible; nothing resets it).
+        The disable phase ends after ``disable_cycles``, or after ``silent_cycles`` cycles in a
+        row in which no TPDO arrived (the cabinet is gone).
         """
         if self._closed:
             return
         self._closed = True
         gone = self.network is None
         try:
-            if self._active and self.exchange is not None:
+            if self._active and self.exchange is not None and any(
+                    p.state == State.OPERATION_ENABLED for p in self.proxies):
+                gone = self.quick_stop(silent_cycles=silent_cycles) is None
+            if self._active and self.exchange is not None and not gone:
                 for proxy in self.proxies:
                     if not proxy.fault_active:
                         proxy.disable()
@@ -219,13 +262,19 @@ class Master:
                             for p in self.proxies):
                         break
                     self.send()
+            watching = {p.axis.node_id for p in self.profiles if p.writable((0x1016, 1))}
+            guarded = self.guarding.nodes if self.guarding is not None else frozenset()
             if self.network is not None and not gone:
                 for n in self.cabinet.node_ids:
                     # a clean end: the drives stop watching the master's heartbeat (0x1016:1,
-                    # listed by commissioning), so its silence now is no fault
-                    if self._active:
+                    # written by commissioning), so its silence now is no fault
+                    # (and a guarded drive stops its life guarding: 0x100C = 0)
+                    if self._active and (n in watching or n in guarded):
                         try:
-                            self.sdo[n].write(0x1016, 1, DataType.UNSIGNED32, 0)
+                            if n in watching:
+                                self.sdo[n].write(0x1016, 1, DataType.UNSIGNED32, 0)
+                            if n in guarded:
+                                self.sdo[n].write(*GUARD_TIME, DataType.UNSIGNED16, 0)
                         except HilError as exc:
                             log.warning("shutdown: node %d: %s", n, exc)
                     self.network.send_nmt(nmt.NmtCommand.ENTER_PRE_OPERATIONAL, n)
@@ -235,6 +284,32 @@ class Master:
             self._active = False
             if self._owns_bus and self._bus is not None:
                 self._bus.shutdown()
+
+    def quick_stop(self, *, max_cycles: int | None = None, rest: float = REST_RAD_S,
+                   silent_cycles: int | None = None) -> bool | None:
+        """Quick stop of every enabled drive, then cycles until each has taken it and every axis
+        that still reports is slower than ``rest`` (rad/s), at most ``max_cycles`` (default:
+        2 s). True when all are at rest; nothing is commanded meanwhile. A drive that does not
+        answer is not confirmed (False); None: ``silent_cycles`` cycles in a row without any
+        TPDO (the cabinet is gone)."""
+        assert self.exchange is not None
+        for proxy in self.proxies:
+            if proxy.state == State.OPERATION_ENABLED:
+                proxy.quick_stop()
+        limit = max_cycles if max_cycles is not None else round(2.0 / self.cabinet.bus.cycle_time)
+        silent = 0
+        for _ in range(limit):
+            status = self.collect().status
+            silent = silent + 1 if len(status.missing) == len(self.exchange.rx_ids) else 0
+            if silent_cycles is not None and silent >= silent_cycles:
+                return None
+            taken = all(p.status != ProxyStatus.IN_PROGRESS for p in self.proxies)
+            speeds = [abs(v) for v, ok in zip(self.velocities(), self.exchange.fresh,
+                                              strict=True) if ok]
+            if taken and all(self.exchange.fresh) and max(speeds, default=0.0) < rest:
+                return True
+            self.send()
+        return False
 
     def __enter__(self) -> Master:
         self.configure()
@@ -246,7 +321,8 @@ class Master:
 
     # -- cycle ------------------------------------------------------------------------------
     def collect(self) -> CycleReport:
-        """Receive this cycle's TPDOs, tick the drive proxies, check heartbeats."""
+        """Receive this cycle's TPDOs, tick the drive proxies, check heartbeats and node
+        guarding."""
         assert self.exchange is not None and self.network is not None
         status = self.exchange.collect(self.cabinet.timeouts.tpdo)
         ex, net = self.exchange, self.network
@@ -261,18 +337,25 @@ class Master:
             if not proxy.follows_setpoint:
                 self._hold_setpoint(i)
         net.poll(0.0)  # heartbeats and EMCY queued behind this cycle's TPDOs
-        report.lost_nodes = net.check_heartbeats()
-        for node in report.lost_nodes:
+        lost = [(n, "heartbeat lost") for n in net.check_heartbeats()]
+        if self.guarding is not None:
+            lost += [(n, f"node guarding lost: {why}") for n, why in self.guarding.check()]
+        report.lost_nodes = [n for n, _ in lost]
+        report.events = net.drain_events()
+        for node, what in lost:
             axis = self._axis(node)
             report.faults.append(DriveTimeoutError(
-                f"axis {axis.name} (node {node}): heartbeat lost (0x8130: life guard error or "
+                f"axis {axis.name} (node {node}): {what} (0x8130: life guard error or "
                 "heartbeat error)", node_id=node, code=0x8130,
                 meaning="life guard error or heartbeat error"))
-        report.events = net.drain_events()
+            if what != "heartbeat lost":
+                report.events.append(BusEvent(report.time_ns, "guarding-lost", node,
+                                              f"node {node}: {what}"))
         return report
 
     def send(self) -> None:
-        """Wait for the cycle's deadline (real time), then RPDOs + SYNC, and the heartbeat."""
+        """Wait for the cycle's deadline (real time), then RPDOs + SYNC, and the heartbeat and
+        the node-guarding requests when due."""
         assert self.exchange is not None and self.network is not None
         self.clock.wait_next()
         self.exchange.send()
@@ -280,6 +363,8 @@ class Master:
             self._hb_next = self.clock.cycle + self._hb_every
             self.network.send(cob.heartbeat(self.cabinet.master.node_id),
                               nmt.encode_heartbeat(nmt.NmtState.OPERATIONAL))
+        if self.guarding is not None:
+            self.guarding.send_due()
 
     def _hold_setpoint(self, i: int) -> None:
         """While an axis does not follow, its setpoint tracks the actual value (no jump later)."""
@@ -306,7 +391,7 @@ class Master:
         """Link angles (rad) from 0x6064."""
         assert self.exchange is not None
         raw = self.exchange.inputs[POSITION_ACTUAL]
-        return [a.from_counts(raw[i]) for i, a in enumerate(self.axes)]
+        return [u.angle(raw[i]) for i, u in enumerate(self.units)]
 
     def velocities(self) -> list[float]:
         """Link velocities (rad/s) from 0x606C (counts/s)."""
@@ -314,7 +399,7 @@ class Master:
         if VELOCITY_ACTUAL not in self.exchange.inputs:
             return [0.0] * len(self.axes)
         raw = self.exchange.inputs[VELOCITY_ACTUAL]
-        return [raw[i] / a.counts_per_rad for i, a in enumerate(self.axes)]
+        return [u.rate(raw[i]) for i, u in enumerate(self.units)]
 
     def torques(self) -> list[float]:
         """Link torques (N·m) from 0x6077 (per mille of rated motor torque)."""
@@ -322,7 +407,7 @@ class Master:
         if TORQUE_ACTUAL not in self.exchange.inputs:
             return [0.0] * len(self.axes)
         raw = self.exchange.inputs[TORQUE_ACTUAL]
-        return [a.permille_to_torque(raw[i]) for i, a in enumerate(self.axes)]
+        return [u.torque(raw[i]) for i, u in enumerate(self.units)]
 
     def set_targets(self, values: Sequence[float]) -> None:
         """Setpoints (SI, link side) per axis in each axis' mode: rad, rad/s or N·m.
@@ -334,12 +419,13 @@ class Master:
         for i, (axis, value) in enumerate(zip(self.axes, values, strict=True)):
             if not self.proxies[i].follows_setpoint:
                 continue
+            units = self.units[i]
             if axis.mode == Mode.CSP:
-                out[TARGET_POSITION][i] = axis.to_counts(value)
+                out[TARGET_POSITION][i] = units.position(value)
             elif axis.mode == Mode.CSV:
-                out[TARGET_VELOCITY][i] = round(value * axis.counts_per_rad)
+                out[TARGET_VELOCITY][i] = units.velocity(value)
             else:
-                out[TARGET_TORQUE][i] = axis.torque_to_permille(value)
+                out[TARGET_TORQUE][i] = units.permille(value)
 
     def set_feedforward(self, velocities: Sequence[float] | None = None,
                         torques: Sequence[float] | None = None) -> None:
@@ -356,13 +442,13 @@ class Master:
                 continue
             if key not in out:
                 raise ConfigError(f"{what} is not mapped in any RPDO of the cabinet")
-            for i, (axis, value) in enumerate(zip(self.axes, values, strict=True)):
+            for i, (units, value) in enumerate(zip(self.units, values, strict=True)):
                 if not self.proxies[i].follows_setpoint:
                     out[key][i] = 0
                 elif key == VELOCITY_OFFSET:
-                    out[key][i] = round(value * axis.counts_per_rad)
+                    out[key][i] = units.velocity(value)
                 else:
-                    out[key][i] = axis.torque_to_permille(value)
+                    out[key][i] = units.permille(value)
 
     # -- blocking helpers for setup -------------------------------------------------------------
     def run_until(self, done: Callable[[], bool], max_cycles: int, what: str,
@@ -400,10 +486,61 @@ class Master:
             raise DriveError("; ".join(pending) + ". Reset the fault (e.g. hil demo "
                              "--reset-faults) once its cause is cleared.",
                              node_id=next(iter(self.initial_faults)))
+        self._confirm_modes()
         for proxy in self.proxies:
             proxy.enable()
         return self.run_until(lambda: all(p.status == ProxyStatus.DONE for p in self.proxies),
                               max_cycles, "enable", each_cycle)
+
+    def _confirm_modes(self) -> None:
+        """The mode handshake before enabling: every drive shows (0x6061) the mode it was
+        commissioned to (0x6060), within the transition timeout; DriveTimeoutError naming the
+        drives that do not."""
+        waiting = unconfirmed_modes(self.cabinet, self.sdo)
+        for _ in range(self.cabinet.timeouts.transition_cycles):
+            if not waiting:
+                return
+            report = self.collect()
+            if report.faults:
+                raise report.faults[0]
+            self.send()
+            waiting = unconfirmed_modes(self.cabinet, self.sdo)
+        if waiting:
+            raise DriveTimeoutError("the mode handshake did not complete within "
+                                    f"{self.cabinet.timeouts.transition_cycles} cycles: "
+                                    f"{'; '.join(waiting)}")
+
+    def rest_over_sdo(self, i: int, rest: float = REST_RAD_S) -> bool | None:
+        """Whether axis ``i``'s drive is at rest, read over SDO (for a drive whose TPDOs do not
+        come: one that left NMT OPERATIONAL): its velocity (0x606C) slower than ``rest``
+        (rad/s) and its power stage not following a setpoint. A drive still in OPERATION
+        ENABLED is sent Quick stop by SDO (controlword 0x6040) and is not at rest yet. None:
+        the drive does not answer (a dead node, NMT STOPPED)."""
+        client = self.sdo[self.axes[i].node_id]
+        try:
+            word = client.read(*STATUSWORD, DataType.UNSIGNED16)
+            velocity = client.read(*VELOCITY_ACTUAL, DataType.INTEGER32)
+            assert isinstance(word, int) and isinstance(velocity, int)
+            if decode_state(word) == State.OPERATION_ENABLED:
+                word = apply_command(self.proxies[i].controlword, Command.QUICK_STOP)
+                client.write(*CONTROLWORD, DataType.UNSIGNED16, word)
+                return False
+        except HilError:
+            return None
+        return abs(self.units[i].rate(velocity)) < rest
+
+    def fault_details(self) -> list[str]:
+        """For every drive in FAULT: its error register and history (0x1001, 0x1003) read over
+        SDO, one line each (after a stop, to show what the drive itself says)."""
+        out = []
+        for axis, proxy in zip(self.axes, self.proxies, strict=True):
+            if proxy.fault_active and axis.node_id in self.sdo:
+                try:
+                    lines = error_lines(self.sdo[axis.node_id])
+                except HilError as exc:
+                    lines = [f"not readable: {exc}"]
+                out += [f"{axis.name} (node {axis.node_id}) {line}" for line in lines]
+        return out
 
     def _fault_still_there(self, node_id: int) -> bool:
         proxy = next(p for p in self.proxies if p.node_id == node_id)

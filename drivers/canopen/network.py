@@ -51,7 +51,8 @@ class BusEvent:
     """Something a user should see: an EMCY, a boot-up, a lost node, a malformed frame."""
 
     time_ns: int
-    kind: str  # "emcy" | "bootup" | "heartbeat-lost" | "malformed" | "nmt-state"
+    #: "emcy" | "bootup" | "heartbeat-lost" | "guarding-lost" | "malformed" | "nmt-state"
+    kind: str
     node_id: int | None
     text: str
     code: int | None = None
@@ -69,6 +70,10 @@ class Network:
         self.clock = clock
         self.node_ids = frozenset(node_ids)
         self.heartbeats = HeartbeatConsumer({n: heartbeat_timeout for n in self.node_ids})
+        #: the nodes whose heartbeat timeout is a loss (the master leaves out those that send
+        #: none and those it guards instead: :mod:`drivers.canopen.guarding`)
+        self.heartbeat_nodes: frozenset[int] = self.node_ids
+        self._error_control: dict[int, Callable[[int, bytes], None]] = {}
         self.counters = BusCounters()
         self.events: deque[BusEvent] = deque(maxlen=max_events)
         self.last_emcy: dict[int, emcy.Emcy] = {}
@@ -135,6 +140,11 @@ class Network:
     def on_emcy(self, listener: Callable[[emcy.Emcy], None]) -> None:
         self._emcy_listeners.append(listener)
 
+    def on_error_control(self, node_id: int, listener: Callable[[int, bytes], None]) -> None:
+        """``listener(node_id, data)`` for every data frame on ``node_id``'s 0x700 + node (a
+        node-guarding answer), before it is routed as a heartbeat."""
+        self._error_control[node_id] = listener
+
     def route(self, msg: can.Message) -> None:
         """Handle one received frame that nobody is waiting for."""
         if msg.is_error_frame:
@@ -175,6 +185,9 @@ class Network:
             listener(message)
 
     def _on_heartbeat(self, node: int, msg: can.Message) -> None:
+        listener = self._error_control.get(node)
+        if listener is not None:
+            listener(node, bytes(msg.data))
         try:
             state = nmt.decode_heartbeat(bytes(msg.data))
         except ValueError as exc:
@@ -203,7 +216,7 @@ class Network:
 
     def check_heartbeats(self) -> list[int]:
         """Nodes whose heartbeat just timed out; each also becomes an event."""
-        lost = self.heartbeats.check(self.clock())
+        lost = [n for n in self.heartbeats.check(self.clock()) if n in self.heartbeat_nodes]
         for node in lost:
             self._event("heartbeat-lost", node,
                         f"node {node}: heartbeat lost (no heartbeat within its timeout)")

@@ -23,6 +23,8 @@ from drivers.canopen.busload import fd_dlc_length
 from drivers.canopen.objects import ObjectKey, name_of
 from drivers.errors import ConfigError
 
+#: COB-ID bit 30 of a PDO's communication parameter: no RTR allowed (CiA 301 §7.5.2.35).
+COB_ID_NO_RTR = 1 << 30
 #: Transmission types (0x1400/0x1800 sub 2): 1..240 synchronous every n-th SYNC, 254/255 event.
 SYNCHRONOUS_EVERY_SYNC = 1
 EVENT_DRIVEN = 255
@@ -70,6 +72,11 @@ class PdoMap:
     entries: tuple[MappedObject, ...]
     fd: bool
     transmission_type: int = SYNCHRONOUS_EVERY_SYNC
+    #: COB-ID bit 30 (CiA 301: no RTR allowed on this PDO), as the drive's default COB-ID has
+    #: it: kept when the PDO is disabled and enabled
+    no_rtr: bool = False
+    #: the drive's mapping is read-only (its EDS): it is used as the drive has it, never written
+    static: bool = False
 
     def __post_init__(self) -> None:
         kind = "RPDO" if self.is_rpdo else "TPDO"
@@ -92,6 +99,11 @@ class PdoMap:
     def wire_len(self) -> int:
         """Length of the frame on the bus (FD frames padded to a valid FD length)."""
         return fd_dlc_length(self.payload_len) if self.fd else self.payload_len
+
+    @property
+    def cob_id_value(self) -> int:
+        """The UNSIGNED32 of the communication parameter's sub 1, PDO enabled."""
+        return self.cob_id | (COB_ID_NO_RTR if self.no_rtr else 0)
 
     @property
     def comm_index(self) -> int:

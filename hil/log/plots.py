@@ -20,9 +20,13 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import ConfigError
+from hil.cycle_record import Phase
 from hil.log.records import CYCLE, TCP_TRUTH, TRIAL
 from hil.log.report import read_log
 
+#: The bands of the cycles of no trial (``hil/cycle_record.py``), as the time view labels them.
+PHASE_LABELS: dict[int, str] = {Phase.CALIBRATION: "calibration", Phase.ENABLING: "enabling",
+                                Phase.QUICK_STOP: "stop", Phase.TO_START: "to start"}
 #: Deviation gain of the 3-D view (Fig. 4 amplifies the deviation 50×).
 GAIN = 50.0
 DPI = 120
@@ -223,8 +227,7 @@ def _time_view(s: SessionSeries) -> Any:
             if not band.output:
                 ax.axvspan(band.start_s, band.end_s, fill=False, hatch="//", ec="0.65",
                            zorder=0, lw=0)
-        names = {-1: "calibration", -2: "enabling", -3: "stop", -4: "to start"}
-        label = (names.get(band.index, "") if band.index < 0
+        label = (PHASE_LABELS.get(band.index, "") if band.index < 0
                  else f"trial {band.index}" + ("\nILC off" if not band.output else ""))
         if math.isfinite(band.max_mm):
             label += f"\nmax {band.max_mm:.3f} mm"

@@ -37,11 +37,14 @@ class Field:
 
 @dataclass(frozen=True)
 class MessageType:
-    """A flat message: its ROS 2 name (``package/msg/Name``), doc and fields."""
+    """A flat message: its ROS 2 name (``package/msg/Name``), doc and fields. ``first``: the
+    number of fields its first published layout had (0: all of them): a reader accepts every
+    layout since (fields are only ever added at the end)."""
 
     name: str
     doc: str
     fields: tuple[Field, ...]
+    first: int = 0
 
     @property
     def schema(self) -> str:
@@ -51,6 +54,15 @@ class MessageType:
             array = f"[{f.count}]" if f.count > 1 else ""
             lines.append(f"{f.type}{array} {f.name}" + (f"  # {f.doc}" if f.doc else ""))
         return "\n".join(lines) + "\n"
+
+    def prefix_sizes(self) -> set[int]:
+        """The sizes of the bodies of every published layout, today's and the older ones (the
+        body up to the end of each field from the ``first`` on)."""
+        fields = self.dtype.fields
+        assert fields is not None
+        start = self.first or len(self.fields)
+        return {fields[f.name][1] + np.dtype(_NUMPY[f.type]).itemsize * f.count
+                for f in self.fields[start - 1:]}
 
     @property
     def dtype(self) -> np.dtype:
@@ -121,7 +133,10 @@ TRIAL = MessageType("hil/msg/Trial", "/hil/trial: one trial's figures (Table II 
     Field("max_mdeg", "float64", doc="max orientation error, 1e-3 deg"),
     Field("rms_mdeg", "float64", doc="RMS orientation error, 1e-3 deg"),
     Field("cycles", "uint32", doc="cycles the figures are over"),
-))
+    Field("source", "uint8", doc="what the figures are on: 1 the plant's true TCP (simulated), "
+                                 "2 the tracker's position and the encoders' orientation (a rig "
+                                 "without ground truth); 0 a log from before this field"),
+), first=10)
 
 #: foxglove.Log as JSON (the schema Foxglove's log panel reads); levels 1..5 DEBUG..FATAL.
 LOG_SCHEMA = """{"title": "foxglove.Log", "type": "object", "properties": {

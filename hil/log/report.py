@@ -18,7 +18,7 @@ import numpy as np
 
 from drivers.errors import ConfigError
 from hil.log.records import CDR_HEADER, CYCLE, TRIAL, MessageType
-from hil.metrics import format_table
+from hil.metrics import SOURCE_TEXT, Source, format_table
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,7 @@ class LoggedTrial:
     rms_mdeg: float
     tracker_max_mm: float = math.nan
     tracker_rms_mm: float = math.nan
+    source: Source = Source.NOT_SAID
 
 
 @dataclass(frozen=True)
@@ -47,13 +48,16 @@ class SessionReport:
 
 
 def _records(messages: Iterator[bytes], mtype: MessageType, topic: str) -> np.ndarray:
+    """The messages as records; one of an older layout (its fields a prefix of today's, as
+    fields are only ever added at the end) gets zeros for the fields it has not got."""
     size = mtype.dtype.itemsize
+    older = mtype.prefix_sizes()
     body = bytearray()
     for data in messages:
-        if data[:4] != CDR_HEADER or len(data) != 4 + size:
+        if data[:4] != CDR_HEADER or len(data) - 4 not in older:
             raise ConfigError(f"{topic}: a message of {len(data)} bytes is not a {mtype.name} "
                               f"({4 + size} bytes, CDR little endian)")
-        body += data[4:]
+        body += data[4:] + bytes(size - (len(data) - 4))
     return np.frombuffer(bytes(body), mtype.dtype)
 
 
@@ -122,7 +126,8 @@ def read_report(path: str | Path) -> SessionReport:
             bool(t["complete"]), float(t["max_mm"]), float(t["rms_mm"]), float(t["max_mdeg"]),
             float(t["rms_mdeg"]),
             float(err.max()) if err.size else math.nan,
-            math.sqrt(float(np.mean(err**2))) if err.size else math.nan))
+            math.sqrt(float(np.mean(err**2))) if err.size else math.nan,
+            Source(int(t["source"]))))
     return SessionReport(path, meta.get("session", {}), rows, int(cycles.size))
 
 
@@ -133,9 +138,13 @@ def format_report(report: SessionReport) -> str:
             f"{meta.get('plant', '?')}, placement {meta.get('placement', '?')}, seed "
             f"{meta.get('seed', '?')}, {report.cycles} cycles, revision "
             f"{meta.get('git_revision', '?')[:12]}")
-    simulated = meta.get("plant", "real") != "real"
-    lines = [head, ("figures on the plant's true TCP:" if simulated else
-                    "figures on the tracker's estimate:"), format_table(report.trials), "",
+    sources = {t.source for t in report.trials} - {Source.NOT_SAID}
+    if len(sources) == 1:
+        said = SOURCE_TEXT[sources.pop()]
+    else:  # an older log: its session metadata tells a simulated one
+        said = SOURCE_TEXT[Source.TRUTH if meta.get("plant", "real") != "real"
+                           else Source.TRACKER]
+    lines = [head, f"{said}:", format_table(report.trials), "",
              "the tracker's view (|x_r − x̂| over valid estimates):",
              "trial  ‖e‖∞ (mm)  RMS(e) (mm)"]
     lines += [f"{t.index:5d}  {t.tracker_max_mm:9.3f}  {t.tracker_rms_mm:11.4f}"

@@ -119,4 +119,5 @@ def trial_record(res: TrialResult) -> np.ndarray:
     rec["max_mm"], rec["rms_mm"] = res.max_mm, res.rms_mm
     rec["max_mdeg"], rec["rms_mdeg"] = res.max_mdeg, res.rms_mdeg
     rec["cycles"] = res.position.size
+    rec["source"] = int(res.source)
     return rec

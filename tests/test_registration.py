@@ -1,0 +1,276 @@
+"""Tracker registration: synthetic truths on the nominal kinematics, the refusals, the file."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from drivers.errors import ConfigError, HilError
+from hil.model.description import load_robot
+from hil.nominal import NominalModel
+from hil.registration import (
+    MAX_CONDITION,
+    MIN_POSES,
+    Registration,
+    RegistrationError,
+    RegistrationFile,
+    default_poses,
+    dump_registration,
+    read_registration,
+    register,
+    tcp_from_reflector,
+    to_base,
+    write_registration,
+)
+
+NOISE = 10e-6  # m, per axis and pose
+#: eᵀΣ⁻¹e of the 9 parameter errors is 9·F(9, 27) (σ² estimated from 3·12 − 9 residual dof);
+#: this bound is exceeded with probability 1e-4 (scipy.stats.f.ppf(0.9999, 9, 27) · 9)
+MAHALANOBIS_9999 = 55.9
+
+
+@pytest.fixture(scope="module")
+def model() -> NominalModel:
+    return NominalModel(load_robot())
+
+
+def truth(rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R, t, o) of a tracker 2.5-4 m from the base, turned about z by any angle and tilted by
+    up to 10°, and a reflector a few mm from the TCP. Without ``rng``: 3 m away, 30° yaw, 5°
+    tilt."""
+    if rng is None:
+        yaw, tilt, roll, distance, azimuth, height = 30.0, 5.0, 0.0, 3.0, 20.0, 0.5
+        offset = np.array([2e-3, -3e-3, 4e-3])
+    else:
+        yaw, azimuth = rng.uniform(-180.0, 180.0, 2)
+        tilt, roll = rng.uniform(-10.0, 10.0, 2)
+        distance, height = rng.uniform(2.5, 4.0), rng.uniform(0.0, 1.5)
+        offset = rng.uniform(-5e-3, 5e-3, 3)
+    # the tracker's axes and position in the base frame, then tracker ← base
+    r_bt = Rotation.from_euler("ZYX", [yaw, tilt, roll], degrees=True).as_matrix()
+    a = np.radians(azimuth)
+    p_bt = np.array([distance * np.cos(a), distance * np.sin(a), height])
+    return r_bt.T, -r_bt.T @ p_bt, offset
+
+
+def measure(model: NominalModel, poses: np.ndarray, r: np.ndarray, t: np.ndarray, o: np.ndarray,
+            rng: np.random.Generator | None = None, noise: float = NOISE) -> np.ndarray:
+    out = []
+    for q in poses:
+        p, rot = model.fk(q)
+        out.append(r @ (p + rot @ o) + t)
+    m = np.array(out)
+    return m if rng is None else m + rng.normal(0.0, noise, m.shape)
+
+
+def errors(reg: Registration, r: np.ndarray, t: np.ndarray,
+           o: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rotation error δφ (R̂ = R·exp(δφ)), translation and offset errors, as ``covariance``."""
+    dphi = Rotation.from_matrix(r.T @ reg.rotation).as_rotvec()
+    return dphi, reg.translation - t, reg.offset - o
+
+
+def test_the_default_set_is_inside_the_limits_and_well_conditioned(model: NominalModel) -> None:
+    poses = default_poses()
+    assert poses.shape == (12, 6)
+    assert np.all(poses >= model.robot.lower) and np.all(poses <= model.robot.upper)
+    r, t, o = truth()
+    reg = register(model, poses, measure(model, poses, r, t, o))
+    assert reg.condition < 3.0, reg.condition          # 2.85, docs/tracker-registration.md
+    for q in poses:                                    # above the floor, off the column
+        tcp, flange = model.fk(q)[0], model.fk(q, "flange")[0]
+        assert tcp[2] > 0.3 and flange[2] > 0.3 and np.hypot(*tcp[:2]) > 0.45
+
+
+def test_noiseless_measurements_give_the_truth(model: NominalModel) -> None:
+    r, t, o = truth()
+    reg = register(model, default_poses(), measure(model, default_poses(), r, t, o))
+    dphi, dt, do = errors(reg, r, t, o)
+    assert np.abs(dphi).max() < 1e-12 and np.abs(dt).max() < 1e-12 and np.abs(do).max() < 1e-12
+    assert reg.max < 1e-12
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_truth_recovered_within_20_um_and_20_urad(model: NominalModel, seed: int) -> None:
+    """A random tracker pose and reflector offset, 10 µm noise: error < 20 µm / 20 µrad / 20 µm
+    and consistent with the stated covariance (Mahalanobis distance below its 1e-4 tail)."""
+    rng = np.random.default_rng(seed)
+    r, t, o = truth(None if seed == 0 else rng)
+    poses = default_poses()
+    reg = register(model, poses, measure(model, poses, r, t, o, rng))
+    dphi, dt, do = errors(reg, r, t, o)
+    assert np.linalg.norm(dphi) < 20e-6, dphi
+    assert np.linalg.norm(dt) < 20e-6, dt
+    assert np.linalg.norm(do) < 20e-6, do
+    e = np.r_[dphi, dt, do]
+    assert e @ np.linalg.solve(reg.covariance, e) < MAHALANOBIS_9999
+
+
+def test_the_uncertainty_matches_the_actual_error(model: NominalModel) -> None:
+    """Over 12 truths and noise draws: the mean χ²/9 of the errors is about 1 (σ neither
+    over- nor under-stated by more than a factor ~1.5) and σ from the residuals about 10 µm."""
+    chi2, noise = [], []
+    poses = default_poses()
+    for seed in range(100, 112):
+        rng = np.random.default_rng(seed)
+        r, t, o = truth(rng)
+        reg = register(model, poses, measure(model, poses, r, t, o, rng))
+        e = np.r_[errors(reg, r, t, o)]
+        chi2.append(e @ np.linalg.solve(reg.covariance, e) / 9)
+        noise.append(np.sqrt(np.sum(reg.residuals ** 2) / (3 * len(poses) - 9)))
+        assert np.all(np.abs(e) < 4 * np.sqrt(np.diag(reg.covariance)))
+    assert 0.5 < np.mean(chi2) < 1.6, chi2
+    assert 0.8 * NOISE < np.mean(noise) < 1.2 * NOISE, noise
+
+
+def test_applying_it_gives_the_tcp(model: NominalModel) -> None:
+    """Tracker points → base frame → TCP, vectorised over leading axes (exact without noise)."""
+    r, t, o = truth(np.random.default_rng(3))
+    poses = default_poses()
+    m = measure(model, poses, r, t, o)
+    reg = register(model, poses, m)
+    frames = [model.fk(q) for q in poses]
+    tcp = np.array([f[0] for f in frames])
+    rot = np.array([f[1] for f in frames])
+    reflector = to_base(reg, np.stack([m, m]))                  # (2, n, 3)
+    assert reflector.shape == (2, len(poses), 3)
+    assert np.abs(reflector[1] - (tcp + rot @ o)).max() < 1e-12
+    got = tcp_from_reflector(reg, reflector, np.stack([rot, rot]))
+    assert got.shape == (2, len(poses), 3) and np.abs(got - tcp).max() < 1e-12
+    assert np.abs(tcp_from_reflector(reg, reflector[0, 0], rot[0]) - tcp[0]).max() < 1e-12
+
+
+# -- refusals -------------------------------------------------------------------------------
+
+def test_too_few_poses_is_refused(model: NominalModel) -> None:
+    r, t, o = truth()
+    poses = default_poses()[:MIN_POSES - 1]
+    with pytest.raises(RegistrationError, match=rf"^{MIN_POSES - 1} poses; .*at least "
+                                                rf"{MIN_POSES}"):
+        register(model, poses, measure(model, poses, r, t, o))
+
+
+@pytest.mark.parametrize("missing", [None, [np.nan, 0.0, 0.0]])
+def test_a_pose_without_measurement_is_refused(model: NominalModel, missing: object) -> None:
+    r, t, o = truth()
+    m: list[object] = list(measure(model, default_poses(), r, t, o))
+    m[7] = missing
+    with pytest.raises(RegistrationError, match=r"^pose 7: no measurement") as info:
+        register(model, default_poses(), m)
+    assert info.value.pose == 7
+    assert isinstance(info.value, HilError) and isinstance(info.value, ValueError)
+
+
+def same_orientation_poses() -> np.ndarray:
+    """Twelve poses of one TCP orientation: j2, j3 vary, j5 undoes them (j2, j3, j5 parallel
+    at j4 = 0), so the offset o is indistinguishable from t."""
+    return np.radians([[10, 10 + d2, -90 + d3, 0, 30 - d2 + d3, 40]
+                       for d2 in (-20, 0, 20, 40) for d3 in (-30, 0, 30)])
+
+
+def test_a_set_of_one_orientation_is_refused(model: NominalModel) -> None:
+    poses = same_orientation_poses()
+    rot0 = model.fk(poses[0])[1]
+    assert all(np.abs(model.fk(q)[1] - rot0).max() < 1e-12 for q in poses)
+    r, t, o = truth()
+    m = measure(model, poses, r, t, o, np.random.default_rng(0))
+    with pytest.raises(RegistrationError, match=rf"badly conditioned: condition number "
+                                                rf"\S+ > {MAX_CONDITION:.4g} \(weakest: "
+                                                rf"(offset|translation)"):
+        register(model, poses, m)
+
+
+def test_a_set_with_a_fixed_wrist_is_refused_by_a_tighter_bound(model: NominalModel) -> None:
+    """The default positions with the wrist at one angle: solvable (condition 24.4, the offset
+    σ three to ten times the default set's), refused when the caller asks for 10."""
+    poses = default_poses().copy()
+    poses[:, 3:] = np.radians([0.0, 30.0, 0.0])
+    r, t, o = truth()
+    m = measure(model, poses, r, t, o, np.random.default_rng(1))
+    reg = register(model, poses, m)
+    assert 20.0 < reg.condition < MAX_CONDITION
+    assert reg.sigma_offset.max() > 5 * register(
+        model, default_poses(), measure(model, default_poses(), r, t, o,
+                                        np.random.default_rng(1))).sigma_offset.max()
+    with pytest.raises(RegistrationError, match=r"condition number 24\.\d+ > 10 "):
+        register(model, poses, m, max_condition=10.0)
+
+
+def test_a_residual_over_the_bound_is_refused(model: NominalModel) -> None:
+    rng = np.random.default_rng(5)
+    r, t, o = truth(rng)
+    m = measure(model, default_poses(), r, t, o, rng)
+    assert register(model, default_poses(), m, max_residual=60e-6).max < 60e-6
+    m[5] += [0.0, 0.3e-3, 0.0]                       # a moved tracker or a bad sample
+    with pytest.raises(RegistrationError, match=r"^pose 5: residual \d+\.\d µm > the bound "
+                                                r"60\.0 µm") as info:
+        register(model, default_poses(), m, max_residual=60e-6)
+    assert info.value.pose == 5
+
+
+# -- the file -------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def record(model: NominalModel) -> RegistrationFile:
+    rng = np.random.default_rng(11)
+    r, t, o = truth(rng)
+    reg = register(model, default_poses(), measure(model, default_poses(), r, t, o, rng))
+    return RegistrationFile(registration=reg, tracker='AT960 "sn" 123\\4 – ü',
+                            date=datetime(2026, 12, 20, 9, 30, 5, 123456, tzinfo=UTC))
+
+
+def test_the_file_round_trips(record: RegistrationFile, tmp_path: Path) -> None:
+    path = tmp_path / "registration.toml"
+    write_registration(path, record)
+    back = read_registration(path)
+    assert back.tracker == record.tracker and back.date == record.date
+    a, b = record.registration, back.registration
+    assert np.abs(a.rotation - b.rotation).max() < 1e-15
+    for name in ("translation", "offset", "poses", "measurements", "residuals", "covariance"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert b.condition == a.condition and b.rms == a.rms and b.max == a.max
+    assert np.array_equal(a.sigma_rotation, b.sigma_rotation)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda s: s[: len(s) // 2], r"not valid TOML"),
+    (lambda s: s.replace("\ntranslation_m = ", "\n# translation_m = "), r"\[transform\] lacks "
+                                                                      r"'translation_m'"),
+    (lambda s: s.replace("quaternion = [", "quaternion = [0.1, "), r"transform\.quaternion "
+                                                                   r"must be a list of 4"),
+    (lambda s: s.replace("[transform]", "[transform]\nscale = 1.0"), r"unknown key 'scale'"),
+    (lambda s: s.replace("format = 1", "format = 2"), r"format = 2"),
+    (lambda s: s.replace("date = 2026-12-20T09:30:05.123456Z", "date = 2026-12-20"),
+     r"date must be an ISO 8601 date-time"),
+    (lambda s: s.replace("measured_m = [", "measured_m = [1.0, ", 1), r"pose\[0\]\.measured_m"),
+    (lambda s: s.replace("residual_m = [", "# residual_m = [", 1), r"pose\[0\]\.residual_m "
+                                                                    r"must be a list of 3"),
+])
+def test_a_corrupt_file_is_refused(record: RegistrationFile, tmp_path: Path, edit: object,
+                                   message: str) -> None:
+    path = tmp_path / "registration.toml"
+    text = dump_registration(record)
+    assert callable(edit)
+    path.write_text(edit(text))
+    with pytest.raises(ConfigError, match=message) as info:
+        read_registration(path)
+    assert str(info.value).startswith(str(path)) and "\n" not in str(info.value)
+
+
+def test_a_non_unit_quaternion_or_edited_residual_is_refused(record: RegistrationFile,
+                                                             tmp_path: Path) -> None:
+    path = tmp_path / "registration.toml"
+    text = dump_registration(record)
+    quat = text.split("quaternion = [")[1].split("]")[0]
+    w = float(quat.split(",")[0])
+    path.write_text(text.replace(f"quaternion = [{w!r}", f"quaternion = [{w * 1.001!r}"))
+    with pytest.raises(ConfigError, match=r"transform\.quaternion must be a unit"):
+        read_registration(path)
+    first = text.split("residual_m = [")[1].split(",")[0]
+    path.write_text(text.replace(f"residual_m = [{first}", "residual_m = [0.5e-3", 1))
+    with pytest.raises(ConfigError, match=r"quality\.residual_(rms|max)_m = .* does not match"):
+        read_registration(path)
