@@ -58,11 +58,18 @@ def find_kernel() -> str | None:
     return kernels[-1] if kernels else None
 
 
+def vcan_modules() -> list[str]:
+    """The test modules that hold vcan-marked tests. Only they are collected: collecting the
+    whole suite imports every module of it, which takes minutes in the emulated guest."""
+    return sorted(str(p) for p in (ROOT / "tests").glob("test_*.py")
+                  if "mark.vcan" in p.read_text(encoding="utf-8"))
+
+
 def pytest_command(extra: list[str], *, guest: bool = False) -> list[str]:
     # In the guest a test may take minutes: pytest-timeout gets 10 min there (not on the host).
     timeout = ["-o", "timeout=600"] if guest else []
     return [sys.executable, "-m", "pytest", "-m", "vcan", "-p", "no:cacheprovider",
-            *timeout, "-rs", str(ROOT / "tests"), *extra]
+            *timeout, "-rs", *vcan_modules(), *extra]
 
 
 def guest_script(extra: list[str]) -> str:
