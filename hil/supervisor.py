@@ -94,7 +94,8 @@ class Supervisor:
             text = "; ".join(str(f) for f in report.faults)
             self._stop(time_s, text)
         if report.lost_nodes:
-            text = f"heartbeat lost: node(s) {', '.join(map(str, report.lost_nodes))}"
+            text = (f"node(s) {', '.join(map(str, report.lost_nodes))} lost (no heartbeat or "
+                    "node-guarding answer within its time)")
             self._stop(time_s, text)
         for event in report.events:
             # an EMCY that is not "error reset" (0x0000), before its statusword says FAULT (a
