@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from drivers.cabinet_file import load_cabinet
 from hil.cli import builtin_cabinet
 from tools.soak import expected, format_soak, run_soak, soak_faults
@@ -20,6 +22,7 @@ def test_soak_faults_are_seeded_recoverable_and_leave_the_last_trial_clean() -> 
     assert expected("tpdo_loss", {"cycles": 1}) == ("bus", 0.01)
 
 
+@pytest.mark.timeout(360)  # 40 simulated s: 50-75 s of wall time, more on a loaded machine
 def test_a_short_soak_balances_its_books(tmp_path: Path) -> None:
     lines: list[str] = []
     # seed 10: a collision to recover from, a clock jump of the tracker, a flood of datagrams
