@@ -100,7 +100,7 @@ class NodeGuarding:
     def send_due(self) -> None:
         """Send the requests that are due (once per cycle, after SYNC); the next of each node is
         due one guard time later (or now, if the cycle came late)."""
-        if not self._started:
+        if not self._started or not self._nodes:
             return
         now = self._clock()
         for node_id, node in self._nodes.items():
@@ -134,6 +134,8 @@ class NodeGuarding:
     def check(self) -> list[tuple[int, str]]:
         """Nodes lost since the last check, with the reason (each once, until it answers
         again)."""
+        if not self._nodes:  # nothing guarded (every cycle of a cabinet with heartbeats)
+            return []
         lost, self._pending = self._pending, []
         if not self._started:
             return lost
