@@ -11,6 +11,7 @@ import time
 from dataclasses import replace
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 from drivers.cabinet import CabinetConfig
 from drivers.cabinet_file import load_cabinet
@@ -100,13 +101,16 @@ def cmd_sim_target(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     tracker, sender = None, None
     if args.tracker:
+        from sim_target.cabinet import tracker_placement
         from sim_target.tracker import TrackerConfig, UdpSender, VirtualTracker
 
         host, port = _address(args.tracker, "--tracker", port_required=True)
         sender = UdpSender((host, port or 0))
         # a real-time stream, as a session's receiver expects: one sample per datagram (the
         # tracker on its own clock: its offset and drift are estimated from arrivals)
-        tracker = VirtualTracker(TrackerConfig(samples_per_datagram=1, seed=args.tracker_seed))
+        # where the plant profile's [tracker] places it: a session registers it first
+        tracker = VirtualTracker(TrackerConfig(samples_per_datagram=1, seed=args.tracker_seed,
+                                               placement=tracker_placement(cabinet)))
     with VirtualCabinet(cabinet, clock=args.clock, tracker=tracker,
                         tracker_send=sender.send_all if sender else None) as sim:
         b = cabinet.bus
@@ -212,7 +216,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     options = SessionOptions(
         experiment, table_in=Path(args.ilc_table) if args.ilc_table else None,
         table_out=Path(args.table_out) if args.table_out else None, trials=args.trials,
-        placement=args.placement, log=log, live=live, recover=args.recover)
+        placement=args.placement, log=log, live=live, recover=args.recover,
+        **_registration_options(args, cabinet))
     session = prepare_session(cabinet, options, say=lambda s: print(s, flush=True))
     bind = (listen[0], listen[1] or 0)
     rig: Rig
@@ -244,6 +249,27 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"hil run: stopped at {at:.3f} s: {result.stopped} ({rest})", file=sys.stderr)
         return EXIT_FAULT
     return EXIT_INTERRUPTED if result.interrupted else 0
+
+
+def _registration_options(args: argparse.Namespace, cabinet: CabinetConfig) -> dict[str, Any]:
+    """``hil run``'s registration options; the embedded cell's registration from the cache
+    (measured there first if it is not) when none is given."""
+    if not args.registration_max_age_days > 0:
+        raise ConfigError(f"--registration-max-age-days {args.registration_max_age_days:g}: "
+                          "must be > 0")
+    if not args.registration_check_mm > 0:
+        raise ConfigError(f"--registration-check-mm {args.registration_check_mm:g}: must be > "
+                          "0 (mm)")
+    max_age = args.registration_max_age_days * 86400.0
+    path = Path(args.registration) if args.registration else None
+    if path is None and not args.external:  # external: the session refuses (prepare_session)
+        from hil.embedded import embedded_registration, registration_against_truth
+
+        path = embedded_registration(cabinet, profile=args.profile, max_age_s=max_age,
+                                     say=lambda s: print(s, flush=True))
+        print(registration_against_truth(cabinet, path, profile=args.profile), flush=True)
+    return {"registration": path, "registration_max_age_s": max_age,
+            "registration_check_m": args.registration_check_mm * 1e-3}
 
 
 def _run_clock(args: argparse.Namespace) -> str:
@@ -398,7 +424,7 @@ def cmd_tracker_register(args: argparse.Namespace) -> int:
     if args.max_residual_um is not None and not args.max_residual_um > 0:
         raise ConfigError(f"--max-residual-um {args.max_residual_um:g}: must be > 0 (µm)")
     options = RegisterOptions(
-        poses_file=Path(args.poses) if args.poses else None, out=Path(args.out),
+        poses=args.poses, out=Path(args.out),
         max_residual=None if args.max_residual_um is None else args.max_residual_um * 1e-6)
 
     def say(text: str) -> None:
@@ -567,6 +593,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where the cascade (4)-(9) is closed: 'controller' (drives in CST, "
                         "Fig. 2 of the paper; default) or 'drive' (drives in CSP with velocity "
                         "and torque offsets, the ILC shifts the setpoint to q_r + u)")
+    p.add_argument("--registration", metavar="FILE",
+                   help="the tracker's registration (from 'hil tracker register'): what the "
+                        "tracker measures is mapped into the robot's base through it, and it "
+                        "is attached to the log. Needed with --external; embedded, the cell's "
+                        "is taken from the cache ($HIL_CACHE_DIR, else ~/.cache/hil-bridge), "
+                        "measured there first (~35 s simulated) when it is not")
+    p.add_argument("--registration-max-age-days", type=float, default=7.0, metavar="DAYS",
+                   help="warn when the registration is older (default 7 days)")
+    p.add_argument("--registration-check-mm", type=float, default=1.0, metavar="MM",
+                   help="before the first trial, at rest at the calibration pose, stop when "
+                        "the tracker sees the TCP farther than MM from where the registration "
+                        "puts it (or 3x the registration's largest residual, if more; "
+                        "default 1 mm): a tracker or a robot that was moved")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("report", help="the per-trial table of a session log",
@@ -694,8 +733,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "fault or a stop, 2 a refusal or bad configuration, 3 bus error. "
                            "Design notes: docs/tracker-registration.md.")
     _cabinet_arg(p)
-    p.add_argument("--poses", metavar="FILE", help="joint poses (TOML, see below); default "
-                   "the built-in set of 12 (hil.registration.default_poses)")
+    p.add_argument("--poses", metavar="SET|FILE", default="default",
+                   help="the poses: 'default' (12 over the workspace, ~290 s of moves), "
+                   "'compact' (8 in front of the robot, ~19 s; what an embedded session's "
+                   "registration uses) or a pose file (TOML, see below)")
     p.add_argument("--out", "-o", default="registration.toml", metavar="FILE",
                    help="the registration file to write (default registration.toml)")
     p.add_argument("--max-residual-um", type=float, metavar="UM",

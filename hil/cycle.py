@@ -23,6 +23,7 @@ from hil.log.session_log import CycleRecorder
 from hil.nominal import NominalModel
 from hil.rig import Rig
 from hil.supervisor import Supervisor
+from hil.tracker_frame import TrackerFrame
 
 #: Where the cascade (4)–(9) is closed: ``controller`` (drives in CST, Fig. 2 of the paper) or
 #: ``drive`` (drives in CSP with velocity and torque offsets; the setpoint is q_r + u).
@@ -33,28 +34,28 @@ PLACEMENTS = ("controller", "drive")
 class Measured:
     """A cycle's inputs: its cycle count and time (ns) at the collect, joint angles (rad) and
     speeds (rad/s) ``(n,)``, the tracker estimate for that time (None: not asked for), the
-    true pose (if the rig knows it)."""
+    true pose (if the rig knows it), and the TCP the tracker sees."""
 
     cycle: int
     time_ns: int
     q: np.ndarray
     qd: np.ndarray
+    #: the resampler's estimate of the reflector (tracker frame): its validity and status
     estimate: Estimate | None
     truth: TcpPose | None
-
-    @property
-    def x(self) -> np.ndarray | None:
-        """The tracker's TCP position (3,) m, None when the estimate is invalid."""
-        e = self.estimate
-        return e.position if e is not None and e.valid else None
+    #: the tracker's TCP position (3,) m, base frame (through the registration), None when
+    #: the estimate is invalid
+    x: np.ndarray | None = None
 
 
 class ControlCycle:
-    """The cycle's steps on ``rig``, shared by every phase of a session."""
+    """The cycle's steps on ``rig``, shared by every phase of a session. ``frame``: the
+    registration that maps the tracker into the base frame (None: the tracker's frame is taken
+    as it is, for a registration that measures it)."""
 
     def __init__(self, rig: Rig, model: NominalModel, supervisor: Supervisor,
                  resampler: Resampler, placement: str, log: SessionLog | None,
-                 n_intervals: int) -> None:
+                 n_intervals: int, frame: TrackerFrame | None = None) -> None:
         self.rig = rig
         self.master: Master = rig.master
         self.model = model
@@ -71,6 +72,9 @@ class ControlCycle:
         #: when a list: every raw tracker sample :meth:`read_tracker` reads is also appended
         #: to it, with its datagram's sender id (``hil tracker register`` averages them)
         self.samples: list[tuple[int, Sample]] | None = None
+        self.frame = frame
+        #: the sender ids of every datagram read so far (a registration is for one tracker)
+        self.senders: set[int] = set()
 
     # -- in --------------------------------------------------------------------------------------
     def measure(self) -> Measured:
@@ -81,29 +85,38 @@ class ControlCycle:
         if self.log is not None:
             self.log_drive_states(now)
         self.supervisor.check_report(report, now * 1e-9)
-        self.read_tracker(now)
+        self.read_tracker()
         return self.state(report, self.resampler.estimate(now))
 
     def state(self, report: CycleReport, estimate: Estimate | None = None) -> Measured:
-        """The joint state of the cycle ``report`` collected, with ``estimate``."""
-        master = self.master
-        return Measured(report.cycle, report.time_ns, np.asarray(master.positions()),
-                        np.asarray(master.velocities()), estimate, self.rig.truth())
+        """The joint state of the cycle ``report`` collected, with the tracker's ``estimate``
+        and the rig's truth, both through the registration into the base frame."""
+        master, frame = self.master, self.frame
+        q = np.asarray(master.positions())
+        truth = self.rig.truth()
+        x = estimate.position if estimate is not None and estimate.valid else None
+        if frame is not None:
+            x = frame.tcp(x, q) if x is not None else None
+            truth = frame.pose(truth) if truth is not None else None
+        return Measured(report.cycle, report.time_ns, q, np.asarray(master.velocities()),
+                        estimate, truth, x)
 
-    def read_tracker(self, now: int) -> None:
-        """What the tracker sent since the last cycle, into the resampler (and the log)."""
+    def read_tracker(self) -> None:
+        """What the tracker sent since the last cycle, into the resampler (and the log), each
+        sample with its datagram's receive time (the source's stamp, on the control clock)."""
         log, sink = self.log, self.samples
         for received in self.rig.tracker.read_datagrams(0.0):
             datagram = received.datagram
+            self.senders.add(datagram.sender_id)
             if sink is not None:
                 sink.extend((datagram.sender_id, s) for s in datagram.samples)
             for s in datagram.samples:
                 valid = bool(Status(s.status) & Status.VALID)
                 self.resampler.ingest(Measurement(s.t_ns, np.asarray(s.position),
-                                                  np.asarray(s.sigma), valid, now))
+                                                  np.asarray(s.sigma), valid, received.recv_ns))
                 if log is not None:
-                    log.tracker_sample(s.t_ns, now, datagram.sender_id, datagram.sequence,
-                                       s.position, s.sigma, int(s.status))
+                    log.tracker_sample(s.t_ns, received.recv_ns, datagram.sender_id,
+                                       datagram.sequence, s.position, s.sigma, int(s.status))
 
     def log_drive_states(self, now: int) -> None:
         """``/drives/status``: every change of a drive's CiA 402 state."""
@@ -151,7 +164,7 @@ class ControlCycle:
         each axis where it is against gravity; logged as :attr:`Phase.ENABLING` with the
         reference TCP position ``x_r`` (3,) m."""
         now = report.time_ns
-        self.read_tracker(now)
+        self.read_tracker()
         if self.log is not None:
             self.log_drive_states(now)
         master = self.master
@@ -171,7 +184,7 @@ class ControlCycle:
         """A cycle of the quick stop (:attr:`Phase.QUICK_STOP`), collected in ``report``: the
         drives brake on their own, nothing is commanded. The tracker is read on, so that its
         stream does not pile up."""
-        self.read_tracker(report.time_ns)
+        self.read_tracker()
         if self.recorder is None:
             return
         m = self.state(report)

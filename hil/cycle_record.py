@@ -18,6 +18,8 @@ class Phase(IntEnum):
     QUICK_STOP = -3  #: the drives brake on their own after a stop; nothing is commanded
     #: a joint move to the path's start: before the calibration, and after a recovery
     TO_START = -4
+    #: the registration's quick check, at rest at the calibration pose before the calibration
+    CHECK = -5
 
 
 class TcpPose(NamedTuple):

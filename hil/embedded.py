@@ -15,6 +15,9 @@ from __future__ import annotations
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
 
 from drivers.cabinet import CabinetConfig
 from drivers.canopen.bus import open_bus
@@ -23,11 +26,24 @@ from drivers.errors import ConfigError
 from drivers.tracker.receiver import TrackerSource, UdpTrackerSource
 from drivers.tracker.resampler import ResamplerConfig
 from hil.cycle_record import TcpPose
-from hil.experiment import Experiment
+from hil.experiment import Experiment, load_experiment
+from hil.model.description import default_path
+from hil.registration_cache import cached_registration, cell_key
+from hil.registration_file import read_registration
 from hil.rig import MAX_DATAGRAMS_PER_CYCLE, Rig, RigNote
 from hil.session import SessionResult, run_session
-from hil.session_setup import PreparedSession, SessionOptions, prepare_session
-from hil.tracker_register import PreparedRegistration
+from hil.session_setup import (
+    REGISTRATION_MAX_AGE_S,
+    PreparedSession,
+    SessionOptions,
+    prepare_session,
+)
+from hil.tracker_register import (
+    PreparedRegistration,
+    RegisterOptions,
+    prepare_registration,
+    run_registration,
+)
 from sim_target.cabinet import PLANTS, VirtualCabinet, plant_kind, tracker_placement
 from sim_target.fault_spec import FaultSpec, parse_fault
 from sim_target.faults import FaultInjector, Injection
@@ -37,6 +53,10 @@ from sim_target.tracker import TrackerConfig, UdpSender, VirtualTracker
 
 #: Where the embedded tracker's receiver binds by default (loopback, any free port).
 LOOPBACK = ("127.0.0.1", 0)
+#: Bumped when the registration's procedure or solve changes: cached ones are measured again.
+REGISTRATION_VERSION = 1
+#: The pose set and the tracker seed of an embedded cell's registration.
+REGISTRATION_POSES, REGISTRATION_SEED = "compact", 1
 
 
 def embedded_channel(cabinet: CabinetConfig) -> CabinetConfig:
@@ -114,6 +134,8 @@ class EmbeddedRig(Rig):
         self.plant = plant_kind(self.cabinet)
         self.seed = seed
         self._tracker_config = tracker
+        placement = tracker.placement if tracker is not None else None
+        self._placement = None if placement is None or placement.is_identity else placement
         self._listen, self._send_to = listen, send_to
         self._lockstep = not realtime
         self._source: UdpTrackerSource | None = None
@@ -137,20 +159,15 @@ class EmbeddedRig(Rig):
                     faults: Sequence[FaultSpec] = (), seed: int = 1, realtime: bool = False,
                     listen: tuple[str, int] = LOOPBACK) -> EmbeddedRig:
         """The rig of an embedded session: the plant ``profile`` (None: the cabinet file's),
-        the arm at the path's start, the session's virtual tracker (``seed`` also seeds its
-        noise), the plan's faults and then ``faults``. The figures are measured on the
-        plant's true TCP pose: a plant without a robot is refused."""
+        the arm at the path's start, the session's virtual tracker where the profile's
+        ``[tracker]`` places it (``seed`` also seeds its noise), the plan's faults and then
+        ``faults``. The figures are measured on the plant's true TCP pose: a plant without a
+        robot is refused."""
         cabinet = with_plant(session.cabinet, profile)
-        kind = plant_kind(cabinet)
-        if not robot_profile(cabinet, session.robot.n_joints, "a session on the embedded "
-                             "cabinet", "its true TCP pose is what the figures measure"
-                             ).tracker.is_identity:
-            raise ConfigError(f"plant profile {kind!r}: its [tracker] places the virtual "
-                              "tracker away from the base or the reflector off the TCP, and a "
-                              "session does not apply a registration yet ('hil tracker "
-                              "register' measures one): drop the [tracker] table for a session")
+        robot_profile(cabinet, session.robot.n_joints, "a session on the embedded cabinet",
+                      "its true TCP pose is what the figures measure")
         faults = plan_faults(session.options.experiment) + tuple(faults)
-        return cls(cabinet, start=list(session.start), tracker=session_tracker(seed),
+        return cls(cabinet, start=list(session.start), tracker=cell_tracker(cabinet, seed),
                    listen=listen, faults=faults, seed=seed, realtime=realtime)
 
     @classmethod
@@ -171,17 +188,20 @@ class EmbeddedRig(Rig):
 
     # -- lifecycle ------------------------------------------------------------------------------
     def _open(self) -> None:
+        self.sim.start(threaded=False)
+        master = self._master = embedded_master(self.cabinet, self.sim, lockstep=self._lockstep)
         config = self._tracker_config
         if config is not None and self._send_to is None:
-            # the receiver takes this tracker's datagrams only: its sender id, from its socket
+            # the receiver takes this tracker's datagrams only: its sender id, from its socket;
+            # stamped on the master's clock in user space: the rig runs on simulated (lock-step
+            # SYNC) time, and the kernel's stamps are wall-clock time, which says nothing of it
             self._source = UdpTrackerSource(self._listen, max_per_read=MAX_DATAGRAMS_PER_CYCLE,
-                                            sender_id=config.sender_id)
+                                            sender_id=config.sender_id, timestamps="user",
+                                            clock=master.clock.now_ns)
             self._sender = UdpSender(self._source.address, source=("127.0.0.1", 0))
             self._source.source = self._sender.local_address
         elif config is not None and self._send_to is not None:
             self._sender = UdpSender(self._send_to)
-        self.sim.start(threaded=False)
-        self._master = embedded_master(self.cabinet, self.sim, lockstep=self._lockstep)
 
     def _close(self) -> None:
         if self._master is not None:
@@ -212,11 +232,14 @@ class EmbeddedRig(Rig):
                                clock="synchronized")
 
     def truth(self) -> TcpPose | None:
+        """The plant's true TCP pose in the virtual tracker's frame (base frame without one)."""
         robot = self.sim.robot
         if robot is None:
             return None
         pose = robot.tcp_truth()
-        return TcpPose(pose.position, pose.rotation)
+        if self._placement is None:
+            return TcpPose(pose.position, pose.rotation)
+        return TcpPose(*self._placement.pose_in_tracker(pose.position, pose.rotation))
 
     def attachments(self) -> Mapping[str, tuple[str, bytes]]:
         if self.plant in PLANTS:
@@ -252,11 +275,64 @@ class EmbeddedRig(Rig):
                           injection.text, "/sim/faults", word))
 
 
+def embedded_registration(cabinet: CabinetConfig, *, profile: str | None = None,
+                          max_age_s: float = REGISTRATION_MAX_AGE_S,
+                          say: Callable[[str], None] = print) -> Path:
+    """The registration file of the embedded cell of ``cabinet`` with plant ``profile`` (None:
+    the cabinet file's): from the cache (``hil.registration_cache``), or measured there with
+    ``hil tracker register`` (the compact pose set, tracker seed 1) and kept. The cell is its
+    files: the cabinet's axes, the plant profile and the robot description."""
+    cabinet = with_plant(cabinet, profile)
+    kind = plant_kind(cabinet)
+    profile_file = profile_path(kind)
+    key = cell_key([
+        f"registration {REGISTRATION_VERSION} {REGISTRATION_POSES} {REGISTRATION_SEED}".encode(),
+        repr((cabinet.robot, cabinet.bus.cycle_time, cabinet.axes)).encode(),
+        profile_file.read_bytes() if profile_file.is_file() else kind.encode(),
+        default_path().read_bytes()])
+
+    def measure(out: Path) -> None:
+        say(f"registration of the embedded cell (plant {kind!r}): not cached, measuring it "
+            f"with the {REGISTRATION_POSES} pose set")
+        prepared = prepare_registration(cabinet, RegisterOptions(poses=REGISTRATION_POSES,
+                                                                 out=out), say=lambda _: None)
+        result = run_registration(prepared, EmbeddedRig.for_registration(
+            prepared, seed=REGISTRATION_SEED))
+        reg = result.record.registration
+        say(f"registration measured: residual RMS {reg.rms * 1e6:.1f} µm, max "
+            f"{reg.max * 1e6:.1f} µm, compliance scale {reg.compliance:.3f} "
+            f"({result.sim_s:.0f} s simulated in {result.wall_s:.0f} s)")
+
+    return cached_registration(key, measure, max_age_s=max_age_s, say=say)
+
+
+def registration_against_truth(cabinet: CabinetConfig, path: Path, *,
+                               profile: str | None = None) -> str:
+    """How far the registration in ``path`` is from the truth of the embedded cell (the virtual
+    tracker's placement), in words: what only a simulation can say."""
+    from scipy.spatial.transform import Rotation
+
+    reg = read_registration(path).registration
+    placement = tracker_placement(with_plant(cabinet, profile))
+    r, t = placement.tracker_from_base()
+    rotation = float(np.linalg.norm(Rotation.from_matrix(r.T @ reg.rotation).as_rotvec()))
+    offset = float(np.linalg.norm(reg.offset - np.array(placement.reflector_offset_m)))
+    return (f"registration {path}: against the embedded cell's truth off by "
+            f"{rotation * 1e6:.1f} µrad, {np.linalg.norm(reg.translation - t) * 1e6:.1f} µm "
+            f"(tracker ← base) and {offset * 1e6:.1f} µm (the reflector's offset: in the "
+            "figures, which are on the true TCP)")
+
+
 def run_embedded(cabinet: CabinetConfig, options: SessionOptions | None = None, *,
                  profile: str | None = None, faults: Sequence[FaultSpec] = (), seed: int = 1,
                  realtime: bool = False,
                  say: Callable[[str], None] = print) -> SessionResult:
-    """A whole session on the embedded rig of ``cabinet`` (tests, tools, the soak)."""
+    """A whole session on the embedded rig of ``cabinet`` (tests, tools, the soak), with the
+    cell's registration (:func:`embedded_registration`) unless ``options`` names one."""
+    options = options or SessionOptions(load_experiment("experiment1"))
+    if options.registration is None:
+        options = replace(options, registration=embedded_registration(
+            cabinet, profile=profile, max_age_s=options.registration_max_age_s, say=say))
     session = prepare_session(cabinet, options, say=say)
     rig = EmbeddedRig.for_session(session, profile=profile, faults=faults, seed=seed,
                                   realtime=realtime)

@@ -75,6 +75,12 @@ class NominalModel:
         placement = self.data.oMf[fid]
         return placement.translation.copy(), placement.rotation.copy()
 
+    def tcp_rotation(self, q: np.ndarray) -> np.ndarray:
+        """The TCP's rotation (3, 3) in the world at ``q`` (the cycle's cheaper half of
+        :meth:`fk`: joint placements and the one frame, no copies of the position)."""
+        pin.forwardKinematics(self.model, self.data, self._q(q))
+        return np.asarray(pin.updateFramePlacement(self.model, self.data, self.tcp_id).rotation)
+
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """TCP Jacobian (6, n): rows (ẋ, ẏ, ż) in m/s and (ω_x, ω_y, ω_z) in rad/s per rad/s of
         each joint, at the TCP, with world axes (``LOCAL_WORLD_ALIGNED``). Rows 0:3 are J_v."""

@@ -102,7 +102,10 @@ class Rig(ABC):
 
     # -- hooks ----------------------------------------------------------------------------------
     def truth(self) -> TcpPose | None:
-        """The true TCP pose of this cycle (a simulation knows it); None: no ground truth."""
+        """The true TCP pose of this cycle as a perfect tracker standing where the tracker
+        stands would measure it, in the tracker's frame (a simulation knows it); the session
+        maps it into the base through the registration, as it does the tracker. None: no
+        ground truth."""
         return None
 
     def attachments(self) -> Mapping[str, tuple[str, bytes]]:
@@ -140,7 +143,12 @@ class ExternalRig(Rig):
         self._source: UdpTrackerSource | None = None
 
     def _open(self) -> None:
-        self._source = UdpTrackerSource(self._listen, max_per_read=MAX_DATAGRAMS_PER_CYCLE)
+        # receive times on the control clock: from the kernel's stamps where the platform has
+        # them and the clock is the wall's; a lock-step clock is not, stamped when read
+        clock = self._master.clock
+        self._source = UdpTrackerSource(self._listen, max_per_read=MAX_DATAGRAMS_PER_CYCLE,
+                                        timestamps="auto" if clock.realtime else "user",
+                                        clock=clock.now_ns)
 
     def _close(self) -> None:
         self._master.shutdown()

@@ -19,7 +19,7 @@ import numpy as np
 from drivers.canopen.master import CycleReport
 from drivers.tracker.resampler import Resampler
 from hil.calibration import CalibrationResult, calibrate
-from hil.cycle import ControlCycle, master_dt
+from hil.cycle import ControlCycle, Measured, master_dt
 from hil.cycle_record import Phase
 from hil.interrupt import Interrupt
 from hil.log.logger import LogSummary, SessionLog
@@ -29,9 +29,11 @@ from hil.model.urdf import to_urdf
 from hil.motion import move_to_start
 from hil.path import default_path_file
 from hil.recovery import Recoveries, Recovery, RecoveryRefused
+from hil.registration_check import check_tracker_id, judge_registration, measure_registration
 from hil.rig import Rig, RigNote
 from hil.session_setup import PreparedSession
 from hil.supervisor import Event, SafetyStop, Supervisor, SupervisorLimits
+from hil.tracker_frame import TrackerFrame
 from hil.trials import TrialSequencer
 
 
@@ -55,6 +57,8 @@ class SessionResult:
     recoveries: list[Recovery] = field(default_factory=list)
     stopped_s: float | None = None  #: when the supervisor stopped the robot (s)
     halted_s: float | None = None  #: when every drive had come to rest after that (s)
+    #: the quick check: how far (m) the tracker saw the TCP from where the registration puts it
+    registration_check: float | None = None
 
 
 def run_session(session: PreparedSession, rig: Rig) -> SessionResult:
@@ -85,7 +89,8 @@ def _describe(log: SessionLog, session: PreparedSession, rig: Rig) -> None:
         "robot.urdf": ("application/xml", to_urdf(session.robot).encode())}
     path_file = default_path_file() if exp.path == "default" else FilePath(exp.path)
     for name, source in (("plan.toml", exp.source), ("path.toml", path_file),
-                         ("cabinet.toml", cabinet.source)):
+                         ("cabinet.toml", cabinet.source),
+                         ("registration.toml", session.options.registration)):
         if source is not None and FilePath(source).is_file():
             files[name] = ("application/toml", FilePath(source).read_bytes())
     files.update(rig.attachments())
@@ -93,7 +98,10 @@ def _describe(log: SessionLog, session: PreparedSession, rig: Rig) -> None:
         "plan": exp.name, "path_digest": session.path.digest, **rig.describe(),
         "robot": session.robot.name, "cycle_time_s": repr(cabinet.bus.cycle_time),
         "placement": session.options.placement, "realtime": str(rig.master.clock.realtime),
-        "table_in": str(session.options.table_in or "")}, files)
+        "table_in": str(session.options.table_in or ""),
+        "registration": str(session.options.registration or ""),
+        "registration_date": session.registration.date.isoformat(),
+        "tracker": session.registration.tracker}, files)
 
 
 class _Session:
@@ -113,9 +121,10 @@ class _Session:
             self.supervisor.listeners.append(
                 lambda ev: log.event(round(ev.time_s * 1e9), ev.kind, ev.text))
         rig.listen(self._note)
+        self.frame = TrackerFrame(session.registration.registration, session.model)
         self.cycle = ControlCycle(rig, session.model, self.supervisor,
                                   Resampler(rig.resampler_config), session.options.placement,
-                                  log, session.ilc.config.n_intervals)
+                                  log, session.ilc.config.n_intervals, self.frame)
         self.offsets = np.zeros(robot.n_joints)
         self.recoveries = Recoveries(self.cycle, session.options.recover, self._enabling,
                                      self.say)
@@ -136,11 +145,13 @@ class _Session:
                 master.configure()
                 master.activate()
                 master.enable_all(each_cycle=self._enabling)
+                check_tracker_id(self.session, self.cycle.senders)
                 self.say(f"session {s.options.experiment.name}: {len(s.trials)} trials on path "
                          f"{s.path.name!r} ({s.reference.intervals} intervals), drives enabled "
                          f"in {master.axes[0].mode.name} (cascade closed in the "
                          f"{s.options.placement})")
                 move_to_start(self.cycle, self._start(), self.say, interrupt)
+                self._check_registration()
                 self._calibrate()
                 first = 0
                 while True:
@@ -184,6 +195,15 @@ class _Session:
     def _enabling(self, report: CycleReport) -> None:
         self.cycle.hold_enabled(report, np.asarray(self.session.path.position(0.0)))
 
+    def _check_registration(self) -> None:
+        """The quick check at rest at the calibration pose (``hil/registration_check.py``)."""
+        cal = self.session.options.experiment.calibration
+        q_point = self.session.reference.q_of(cal.lam) + self.offsets
+        distance = self.result.registration_check = measure_registration(
+            self.session, self.cycle, self.frame,
+            lambda: self._hold_measured(q_point, Phase.CHECK), self.dt)
+        judge_registration(self.session, distance)
+
     def _calibrate(self) -> None:
         s = self.session
         cal = s.options.experiment.calibration
@@ -202,12 +222,16 @@ class _Session:
     def _hold(self, q_ref: np.ndarray) -> np.ndarray | None:
         """One cycle at rest at ``q_ref`` (the calibration): the tracker's estimate (m) or
         None."""
+        return self._hold_measured(q_ref).x
+
+    def _hold_measured(self, q_ref: np.ndarray, phase: Phase = Phase.CALIBRATION) -> Measured:
+        """One cycle at rest at ``q_ref`` (rad), logged as ``phase``."""
         cycle = self.cycle
         m = cycle.measure()
         zero = np.zeros_like(q_ref)
         command = cycle.send(m, q_ref, zero, zero, None)
         if cycle.recorder is not None:
             lam = self.session.options.experiment.calibration.lam
-            cycle.record(m, Phase.CALIBRATION, lam=lam, q_ref=q_ref, command=command,
+            cycle.record(m, phase, lam=lam, q_ref=q_ref, command=command,
                          e_q=q_ref - m.q, x_r=np.asarray(self.session.path.position(lam)), x=m.x)
-        return m.x
+        return m

@@ -35,7 +35,15 @@ from hil.motion import BOUND
 from hil.nominal import NominalModel
 from hil.path import Path, load_path
 from hil.reference import JointReference, load_reference
+from hil.registration_file import RegistrationFile, read_registration
 from hil.table_store import TableStore
+
+#: A registration older than this is warned about (s): a week.
+REGISTRATION_MAX_AGE_S = 7 * 86400.0
+#: The quick check before the first trial stops a session whose tracker sees the TCP farther
+#: than this (m) from where the registration puts it, or than 3 × the registration's largest
+#: residual if that is more.
+REGISTRATION_CHECK_M = 1e-3
 
 
 @dataclass(frozen=True)
@@ -54,6 +62,10 @@ class SessionOptions:
         recover: after a stop by the supervisor, recommission and re-enable the drives, move
             back to the path's start and go on with the next trial (at most this many times;
             0: a stop ends the session). A Ctrl-C stop is never recovered from.
+        registration: the tracker's registration file (``hil tracker register``); a session
+            needs one.
+        registration_max_age_s: warn when the registration is older (s).
+        registration_check_m: the quick check's bound (m), see ``REGISTRATION_CHECK_M``.
     """
 
     experiment: Experiment
@@ -64,6 +76,9 @@ class SessionOptions:
     log: FilePath | None = None
     live: tuple[str, int] | None = None
     recover: int = 0
+    registration: FilePath | None = None
+    registration_max_age_s: float = REGISTRATION_MAX_AGE_S
+    registration_check_m: float = REGISTRATION_CHECK_M
 
 
 @dataclass(frozen=True)
@@ -81,6 +96,9 @@ class PreparedSession:
     tables: TableStore
     cabinet: CabinetConfig
     say: Callable[[str], None]
+    registration: RegistrationFile
+    #: the sender id the registration is for: the session's tracker stream must carry it
+    tracker_id: int
 
     @property
     def start(self) -> np.ndarray:
@@ -180,5 +198,37 @@ def prepare_session(cabinet: CabinetConfig, options: SessionOptions | None = Non
     if options.live is not None and options.log is None:
         raise ConfigError("the live view is served by the session logger: it needs a log "
                           "(drop --no-log)")
+    registration, tracker_id = load_session_registration(options, robot, say)
     return PreparedSession(options, trials, robot, model, path, reference, ilc, tables,
-                           cabinet, say)
+                           cabinet, say, registration, tracker_id)
+
+
+def load_session_registration(options: SessionOptions, robot: RobotDescription,
+                              say: Callable[[str], None]) -> tuple[RegistrationFile, int]:
+    """The session's registration and the sender id it is for: ConfigError when there is
+    none, it is corrupt, or it is for another robot or a tracker the stream cannot name; a
+    warning when it is older than ``options.registration_max_age_s``."""
+    path = options.registration
+    if path is None:
+        raise ConfigError("no registration of the tracker: a session maps what the tracker "
+                          "measures into the robot's base through one. Measure it with 'hil "
+                          "tracker register --out FILE' (add --external for a real cabinet) "
+                          "and pass --registration FILE")
+    record = read_registration(path)
+    where = f"{path}"
+    if record.robot != robot.name:
+        raise ConfigError(f"{where}: robot = {record.robot!r}, this session's robot is "
+                          f"{robot.name!r}: register the tracker with this robot")
+    if record.registration.poses.shape[1] != robot.n_joints:
+        raise ConfigError(f"{where}: its poses have {record.registration.poses.shape[1]} "
+                          f"joints, the robot {robot.n_joints}")
+    kind, _, number = record.tracker.partition(" ")
+    if kind != "sender_id" or not number.isdigit():
+        raise ConfigError(f"{where}: tracker = {record.tracker!r}: a session checks the "
+                          "stream's sender id against it: 'sender_id N'")
+    age = record.age_s()
+    if age > options.registration_max_age_s:
+        say(f"warning: the registration {where} is {age / 86400:.1f} days old (more than "
+            f"{options.registration_max_age_s / 86400:g}): if anything in the cell moved, "
+            "register the tracker again")
+    return record, int(number)

@@ -47,12 +47,13 @@ class ListenStats:
         d = np.asarray(self.delays_ns, dtype=float) / 1e6
         spread = float(d.max() - d.min()) if d.size else 0.0
         rejected = {k: v for k, v in counters.as_dict().items()
-                    if v and k not in ("datagrams", "samples", "lost")}
+                    if v and k not in ("datagrams", "samples", "lost", "user_stamped")}
         return (f"  {rate}  {self.datagrams / seconds:6.1f} datagrams/s  valid "
                 f"{100.0 * self.valid / self.samples:5.1f} %  beam broken "
                 f"{100.0 * self.beam_broken / self.samples:5.1f} %  arrival-timestamp median "
                 f"{float(np.median(d)):.3f} ms spread {spread:.3f} ms  lost {counters.lost}"
-                + (f"  rejected {rejected}" if rejected else ""))
+                + (f"  rejected {rejected}" if rejected else "")
+                + (f"  user-stamped {counters.user_stamped}" if counters.user_stamped else ""))
 
 
 def collect(source: TrackerSource, stats: ListenStats, timeout: float) -> None:
@@ -77,6 +78,7 @@ def listen(source: TrackerSource, *, seconds: float, interval: float = 1.0,
            say: Callable[[str], None] = print,
            clock: Callable[[], float] = time.monotonic) -> ListenStats:
     """Report every ``interval`` s for ``seconds`` s; returns the figures of the whole run."""
+    say(f"  receive times: {source.timestamping}")
     total = ListenStats()
     end = clock() + seconds
     while clock() < end:

@@ -36,14 +36,15 @@ from hil.nominal import NominalModel
 from hil.recovery import Recoveries
 from hil.registration import (
     MAX_CONDITION,
+    POSE_SETS,
     Registration,
     RegistrationError,
-    RegistrationFile,
     check_pose_set,
+    compact_poses,
     default_poses,
     register,
-    write_registration,
 )
+from hil.registration_file import RegistrationFile, write_registration
 from hil.rig import Rig
 from hil.session_setup import check_robot, placed_cabinet
 from hil.supervisor import SafetyStop, Supervisor, SupervisorLimits
@@ -68,7 +69,8 @@ class RegisterOptions:
     """What a user changes about a registration (``hil tracker register --help``).
 
     Attributes:
-        poses_file: a TOML file of joint poses (:func:`load_poses`); None: ``default_poses()``.
+        poses: a built-in pose set (``POSE_SETS``: ``default``, ``compact``) or a TOML file of
+            joint poses (:func:`load_poses`).
         out: where the registration file is written.
         max_residual: refuse when a pose's residual norm exceeds this (m); None: no bound.
         max_condition: refuse a pose set whose condition number is larger.
@@ -77,7 +79,7 @@ class RegisterOptions:
         average_s: how long the tracker's samples are averaged at a pose (s).
     """
 
-    poses_file: Path | None = None
+    poses: str = "default"
     out: Path = Path("registration.toml")
     max_residual: float | None = None
     max_condition: float = MAX_CONDITION
@@ -181,10 +183,11 @@ def prepare_registration(cabinet: CabinetConfig, options: RegisterOptions | None
     robot = load_robot()
     check_robot(cabinet, robot)
     model = NominalModel(robot)
-    if options.poses_file is not None:
-        poses, source = load_poses(options.poses_file, robot), str(options.poses_file)
+    if options.poses in POSE_SETS:
+        poses = default_poses() if options.poses == "default" else compact_poses()
+        source = f"the {options.poses} set"
     else:
-        poses, source = default_poses(), "the default set"
+        poses, source = load_poses(options.poses, robot), options.poses
     check_limits(poses, robot, source)
     condition = check_pose_set(model, poses, max_condition=options.max_condition)
     if not options.out.resolve().parent.is_dir():
@@ -214,7 +217,8 @@ def run_registration(prepared: PreparedRegistration, rig: Rig) -> RegistrationRe
     reg = register(prepared.model, np.array([m.q for m in measured]),
                    [m.reflector for m in measured], max_residual=options.max_residual,
                    max_condition=options.max_condition)
-    record = RegistrationFile(reg, f"sender_id {senders.pop()}", datetime.now(UTC))
+    record = RegistrationFile(reg, f"sender_id {senders.pop()}", datetime.now(UTC),
+                              prepared.robot.name)
     write_registration(options.out, record)
     return RegistrationResult(record, measured, cycles, cycles * prepared.cabinet.bus.cycle_time,
                               time.perf_counter() - started)

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from drivers.errors import ConfigError
 from drivers.tomlfile import only_keys, read_toml
-from sim_target.tracker_placement import TrackerPlacement, parse_placement
+from sim_target.tracker_placement import CELL, TrackerPlacement, parse_placement
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
 BUILTIN = ("ideal", "rigid", "paper")
@@ -63,7 +63,8 @@ class PlantProfile:
     disturbance_std: tuple[float, ...] | None = None  # N·m, non-repetitive torque noise
     disturbance_time: float = 0.02  # s, correlation time of that noise
     #: the virtual tracker's pose in the cell and its reflector's offset from the TCP
-    tracker: TrackerPlacement = field(default_factory=TrackerPlacement)
+    #: (no ``[tracker]`` table: ``CELL``, 3 m away and turned)
+    tracker: TrackerPlacement = CELL
 
     @property
     def is_ideal(self) -> bool:
@@ -135,7 +136,7 @@ def parse_profile(raw: Mapping[str, Any], *, name: str, source: Path | None = No
                                f"{where}: [disturbance] torque_std"),
         disturbance_time=_positive(dist.get("correlation_time", 0.02),
                                    f"{where}: [disturbance] correlation_time"),
-        tracker=parse_placement(raw.get("tracker", {}), where),
+        tracker=parse_placement(raw.get("tracker"), where),
         **arrays)
 
 

@@ -91,7 +91,7 @@ class TrackerPlacement:
         reflector_offset_m: the reflector from the model's TCP, in the TCP's axes (m), ``(3,)``.
 
     The default (origin, identity, no offset) is a tracker that measures the TCP in the base
-    frame, as before the tracker had a pose.
+    frame; a plant profile without a ``[tracker]`` table has :data:`CELL` instead.
     """
 
     position_m: Vec3 = (0.0, 0.0, 0.0)
@@ -122,6 +122,20 @@ class TrackerPlacement:
         (``hil.registration``)."""
         r_bt = np.array(quat_to_matrix(self.orientation))
         return r_bt.T, -r_bt.T @ np.array(self.position_m, dtype=float)
+
+    def pose_in_tracker(self, position: np.ndarray,
+                        rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A pose in the base frame (position (3,) m, rotation (3, 3)) as the tracker's frame
+        has it: (R·x + t, R·Q)."""
+        r, t = self.tracker_from_base()
+        return r @ np.asarray(position) + t, r @ np.asarray(rotation)
+
+
+#: Where a plant profile without a ``[tracker]`` table puts the tracker: 3 m from the base,
+#: turned 30° about z and tilted by 1° and −2°, the reflector 2, −3 and 4 mm off the TCP. Every
+#: embedded session goes through a registration.
+CELL = TrackerPlacement((2.6, 1.5, 0.5), rpy_quat(math.radians(1.0), math.radians(-2.0),
+                                                  math.radians(30.0)), (0.002, -0.003, 0.004))
 
 
 class Placer:
@@ -165,7 +179,10 @@ def parse_placement(raw: Any, where: str) -> TrackerPlacement:
     frame, m), its orientation as ``rpy_deg = [roll, pitch, yaw]`` (about the fixed x, y, z
     axes, Rz·Ry·Rx) or ``quaternion = [w, x, y, z]`` (unit within 1e-6, normalised; base ←
     tracker), ``reflector_offset_m = [x, y, z]`` (from the model's TCP, TCP axes, m). Every key
-    is optional (default: the origin, identity, no offset); ConfigError naming the key."""
+    is optional (default: the origin, identity, no offset); ConfigError naming the key. No
+    table (None): :data:`CELL`."""
+    if raw is None:
+        return CELL
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{where}: [tracker] must be a table")
     here = f"{where}: [tracker]"

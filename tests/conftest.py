@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import os
+import shutil
+import socket
+import tempfile
 import tomllib
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import can
@@ -16,6 +20,52 @@ from drivers.cabinet import CabinetConfig
 from drivers.cabinet_file import parse_cabinet
 from drivers.canopen.master import Master
 from sim_target.cabinet import VirtualCabinet
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The run's own registration cache (HIL_CACHE_DIR, also for the subprocesses the tests
+    start): every embedded cell is registered once per run, as on a fresh machine, unless the
+    caller points HIL_CACHE_DIR somewhere already."""
+    if not os.environ.get("HIL_CACHE_DIR"):
+        folder = tempfile.mkdtemp(prefix="hil-test-cache-")
+        os.environ["HIL_CACHE_DIR"] = folder
+        config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
+
+
+def registration_of(cabinet: CabinetConfig, profile: str | None = None) -> Path:
+    """The registration of ``cabinet``'s embedded cell (plant ``profile``), from the run's
+    cache (measured there first)."""
+    from hil.embedded import embedded_registration
+
+    return embedded_registration(cabinet, profile=profile, say=lambda _: None)
+
+
+def synthetic_registration(folder: Path, *, sender_id: int = 1, days_old: float = 0.0) -> Path:
+    """A registration file solved from noiseless synthetic measurements of a tracker 3 m from
+    the base (turned 30°) on the nominal kinematics: a valid file for tests that only need one
+    (the command line's checks), without measuring a cell."""
+    from datetime import UTC, datetime, timedelta
+
+    import numpy as np
+
+    from hil.model.description import load_robot
+    from hil.nominal import NominalModel
+    from hil.registration import default_poses, register
+    from hil.registration_file import RegistrationFile, write_registration
+
+    robot = load_robot()
+    model = NominalModel(robot)
+    c, s = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
+    rotation, translation = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]), \
+        np.array([-2.5, 0.2, -0.5])
+    poses = default_poses()
+    measured = [rotation @ model.fk(q)[0] + translation for q in poses]
+    reg = register(model, poses, measured)
+    path = folder / f"registration-{sender_id}.toml"
+    write_registration(path, RegistrationFile(reg, f"sender_id {sender_id}",
+                                              datetime.now(UTC) - timedelta(days=days_old),
+                                              robot.name))
+    return path
 
 
 def env_timeouts() -> dict[str, Any]:
@@ -82,6 +132,15 @@ def close_session(session: Session) -> None:
     session.sim.shutdown()
     session.sniffer.shutdown()
     assert session.sim.error is None, f"cabinet thread failed: {session.sim.error!r}"
+
+
+@pytest.fixture
+def tx() -> Iterator[socket.socket]:
+    """A UDP socket bound to loopback (any port): the sender of a receiver test."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    yield sock
+    sock.close()
 
 
 @pytest.fixture

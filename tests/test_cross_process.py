@@ -746,18 +746,19 @@ def test_nanotec_sim_target_stops_cleanly_on_sigterm(nanotec_session: Shell) -> 
 # -- an external session, short: hil run --external against hil sim-target at 1 ms --------------
 
 EXTERNAL_TRACKER = "127.0.0.1:5555"  # loopback of the private namespace
-EXTERNAL_COMMAND_TIMEOUT = 120  # s; the session itself takes ~20 s wall
-EXTERNAL_SHELL_TIMEOUT = 160  # s
+EXTERNAL_COMMAND_TIMEOUT = 120  # s; the session itself takes ~25 s wall
+REGISTER_TIMEOUT = 200  # s; the registration (compact set) ~50 s wall, more on a loaded machine
+EXTERNAL_SHELL_TIMEOUT = 360  # s
 # Two trials as short as they stay meaningful: the default path at 0.25 trials/s (a lap in 4 s,
-# the joints at most ~3.3 rad/s, below every velocity limit), one calibration iteration with a
+# the joints at most ~3.3 rad/s, below every velocity limit), two calibration iterations with a
 # short settle. The move to the path's start (~7.5 s) cannot be shortened from here.
 EXTERNAL_PLAN = """\
 name = "ci-external"
 [ilc]
 t_d = 0.05
 [calibration]
-settle_s = 0.5
-iterations = 1
+settle_s = 1.0
+iterations = 2
 [[trial]]
 speed = 0.25
 [[trial]]
@@ -794,10 +795,17 @@ def _external_attempt(d: Path) -> Shell:
     plan = d / "plan.toml"
     plan.write_text(EXTERNAL_PLAN)
     cab = q(cabinet)
+    registration = q(d / "registration.toml")
     body = start_sim_target(d, cabinet, f" --tracker {EXTERNAL_TRACKER}")
     body += 'if [ "$ready" = 1 ]; then\n'
+    # the tracker is registered first, as on a rig: the virtual one stands 3 m away, turned
+    body += command(d, "register", hil(f"tracker register --external --yes --cabinet {cab} "
+                                       f"--poses compact --tracker-listen {EXTERNAL_TRACKER} "
+                                       f"--out {registration}"),
+                    timeout=REGISTER_TIMEOUT)
     body += command(d, "run", hil(f"run --external --yes --cabinet {cab} --plan {q(plan)} "
                                   f"--trials 2 --tracker-listen {EXTERNAL_TRACKER} "
+                                  f"--registration {registration} "
                                   f"--log {q(d / 'session.mcap')}"),
                     timeout=EXTERNAL_COMMAND_TIMEOUT)
     body += "fi\n" + stop_sim_target(d, "TERM")
@@ -814,8 +822,10 @@ def external_session(tmp_path_factory: pytest.TempPathFactory) -> Shell:
     assert config.bus.cycle_time == 0.001 and config.node_ids == NODES, config.bus
     assert {a.plant for a in config.axes} == {"paper"}, [a.plant for a in config.axes]
     shell = _external_attempt(d)
-    if shell.rc("run") == 1 and SYNC_LOST in shell.text("run.out"):
-        first = shell.text("run.out")
+    stalled = [name for name in ("register", "run")
+               if shell.rc(name) == 1 and SYNC_LOST in shell.text(f"{name}.out")]
+    if stalled:
+        first = shell.text(f"{stalled[0]}.out")
         stop = next((line for line in first.splitlines() if "stopped at" in line), SYNC_LOST)
         warnings.warn(f"external session stopped by a SYNC loss (host stall), run again: {stop}",
                       stacklevel=1)
@@ -843,8 +853,12 @@ def test_external_session_runs_two_trials_on_the_tracker(external_session: Shell
     calibrated on the tracker, runs two trials; the table's figures come from the tracker and
     say so, and the overruns are counted (not judged: this machine is not real-time)."""
     shell = external_session
+    assert shell.rc("register") == 0, shell.describe()
+    assert "registration written:" in shell.text("register.out"), shell.describe()
     out = shell.text("run.out")
     assert shell.rc("run") == 0, shell.describe()
+    assert re.search(r"^registration check at λ = 0: the tracker sees the TCP [0-9.]+ mm", out,
+                     re.M), out
     assert "hil run --external will move an external cabinet:" in out, out
     assert "confirmed by --yes" in out, out
     assert "SYNC every 1 ms on the wall clock" in out, out

@@ -24,6 +24,7 @@ from hil.model.description import load_robot
 from hil.motion import AT_START_RAD, MIN_MOVE_S, MOVE_RAD_S, JointMove, move_to_start
 from hil.session_setup import SessionOptions, prepare_session
 from hil.supervisor import SafetyStop
+from tests.conftest import synthetic_registration
 
 ROBOT = load_robot().name
 #: one trial, no calibration: cheap to prepare
@@ -100,7 +101,8 @@ def test_an_external_cabinet_is_paced_on_the_wall_clock_unless_lockstep_is_asked
         monkeypatch: pytest.MonkeyPatch) -> None:
     _terminal(monkeypatch, None)
     if argv[0] == "run":
-        argv = [*argv, "--plan", _plan(tmp_path), "--no-log"]
+        argv = [*argv, "--plan", _plan(tmp_path), "--no-log", "--registration",
+                str(synthetic_registration(tmp_path))]
     with pytest.raises(Built):
         main(argv)
     (call,) = built
@@ -123,7 +125,8 @@ def test_without_yes_and_without_a_terminal_nothing_is_built(
         command: str, built: list[dict[str, Any]], tmp_path: Path,
         capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     _terminal(monkeypatch, None)
-    extra = ["--plan", _plan(tmp_path), "--no-log"] if command == "run" else []
+    extra = ["--plan", _plan(tmp_path), "--no-log", "--registration",
+             str(synthetic_registration(tmp_path))] if command == "run" else []
     assert main([command, "--external", *extra]) == EXIT_CONFIG
     out = capsys.readouterr()
     assert out.err.count("\n") == 1, out.err
@@ -159,10 +162,11 @@ def test_the_demo_names_cabinet_nodes_and_motion_and_asks(
 
 def test_a_session_names_the_move_to_the_start_the_calibration_and_the_trials(
         built: list[dict[str, Any]], capsys: pytest.CaptureFixture[str],
-        monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     _terminal(monkeypatch, None)
     with pytest.raises(Built):
-        main(["run", "--external", "--yes", "--no-log"])  # experiment1
+        main(["run", "--external", "--yes", "--no-log", "--registration",
+              str(synthetic_registration(tmp_path))])  # experiment1
     said = capsys.readouterr().out
     assert "hil run --external will move an external cabinet:" in said
     assert "nodes 1 (J1), 2 (J2)" in said and "on the wall clock" in said
@@ -218,7 +222,8 @@ def test_a_session_refuses_a_cabinet_that_does_not_drive_the_models_robot(
     path = _cabinet_without(tmp_path, robot)
     with pytest.raises(ConfigError, match="robot") as info:
         prepare_session(load_cabinet(path), SessionOptions(parse_experiment({
-            "trial": [{"speed": 0.1}]})), say=lambda _: None)
+            "trial": [{"speed": 0.1}]}), registration=tmp_path / "none.toml"),
+            say=lambda _: None)
     text = str(info.value)
     assert text.startswith(f"{path}: robot: {words}") and f"robot = '{ROBOT}'" in text
     for external in ([], ["--external", "--yes"]):

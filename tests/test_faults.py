@@ -335,7 +335,7 @@ def test_a_confirmed_stop_is_recovered_and_the_arm_moved_back_to_the_start(
                for s in lines), lines
     cycles = read_log(log, {"/hil/cycle": CYCLE})[0]["/hil/cycle"]
     phases = [int(k) for k, _ in itertools.groupby(cycles["trial"].tolist())]
-    assert phases == [-2, 0, -3, -2, -4, 1]
+    assert phases == [-2, -5, 0, -3, -2, -4, 1]  # the registration check (-5) before trial 0
     back = cycles[cycles["trial"] == -4]
     assert np.abs(back["qd"]).max() < 1.2 * 0.25 and np.abs(back["qd"][-1]).max() < 1e-2
     assert (np.diff(cycles["cycle"].astype(np.int64)) == 1).all()

@@ -21,10 +21,10 @@ from hil.metrics import Source
 from hil.rig import ExternalRig
 from hil.session import run_session
 from hil.session_setup import SessionOptions, prepare_session
-from sim_target.cabinet import VirtualCabinet
+from sim_target.cabinet import VirtualCabinet, tracker_placement
 from sim_target.fault_spec import parse_fault_arg
 from sim_target.tracker import TrackerConfig, UdpSender, VirtualTracker
-from tests.conftest import unique_channel
+from tests.conftest import registration_of, unique_channel
 
 #: one trial, no calibration
 PLAN = {"name": "one", "ilc": {"t_d": 0.05}, "calibration": {"enabled": False},
@@ -54,13 +54,15 @@ def test_a_session_runs_on_an_external_rig(tmp_path: Path) -> None:
     cabinet = load_cabinet(builtin_cabinet())
     cabinet = replace(cabinet, bus=replace(cabinet.bus, channel=unique_channel()))
     table, log = tmp_path / "t.npz", tmp_path / "s.mcap"
-    options = SessionOptions(parse_experiment(FAST), table_out=table, log=log)
+    options = SessionOptions(parse_experiment(FAST), table_out=table, log=log,
+                             registration=registration_of(cabinet))
     lines: list[str] = []
     session = prepare_session(cabinet, options, say=lines.append)
     rig = ExternalRig(session.cabinet, ("127.0.0.1", 0), realtime=False)
     send = _LateSender(rig)
+    tracker = TrackerConfig(seed=3, placement=tracker_placement(cabinet))  # the cell's
     sim = VirtualCabinet(session.cabinet, clock="sync", start_positions=list(session.start),
-                         tracker=VirtualTracker(TrackerConfig(seed=3)), tracker_send=send)
+                         tracker=VirtualTracker(tracker), tracker_send=send)
     with sim:
         result = run_session(session, rig)
     if send.sender is not None:
@@ -92,7 +94,9 @@ def test_a_session_runs_on_an_external_rig(tmp_path: Path) -> None:
 
 def test_the_embedded_rig_refuses_what_cannot_work_before_anything_starts() -> None:
     cabinet = load_cabinet(builtin_cabinet())
-    session = prepare_session(cabinet, SessionOptions(parse_experiment(PLAN)), say=print)
+    session = prepare_session(cabinet, SessionOptions(parse_experiment(PLAN),
+                                                      registration=registration_of(cabinet)),
+                              say=print)
     with pytest.raises(ConfigError, match="node 9 is not in the cabinet"):
         EmbeddedRig.for_session(session, faults=(parse_fault_arg("node_death@1s,node=9"),))
     with pytest.raises(ConfigError, match="needs a MuJoCo plant profile"):

@@ -20,8 +20,11 @@ from hil.ilc import IlcConfig, PathIlc
 from hil.ilc_table import load_table, save_table
 from hil.metrics import format_table
 from hil.path import load_path
+from hil.registration_file import read_registration
 from hil.session import SessionResult
 from hil.session_setup import SessionOptions
+from sim_target.tracker_placement import CELL
+from tests.conftest import registration_of
 from tests.test_session_log import read as read_log
 
 PLAN = """
@@ -29,7 +32,7 @@ name = "two-fast"
 [ilc]
 t_d = 0.05
 [calibration]
-settle_s = 0.4
+settle_s = 1.0
 iterations = 2
 [[trial]]
 speed = 0.12
@@ -79,18 +82,20 @@ def test_the_session_log_holds_every_cycle_trial_and_table(learned: Learned) -> 
     topics, _ = read_log(res.log.path)
     every, truth = topics["/hil/cycle"], topics["/sim/tcp_truth"]
     assert len(every) == len(truth)
-    # from the calibration on (trial −1) every cycle is logged, once, in order; while the
-    # drives enable (−2) every cycle but the one that finds them all enabled (the master's
-    # run_until sends nothing in it)
+    # from the registration's check on (trial −5, then the calibration −1) every cycle is
+    # logged, once, in order; while the drives enable (−2) every cycle but the one that finds
+    # them all enabled (the master's run_until sends nothing in it)
     numbers = np.array([c.cycle for c in every])
-    first = next(i for i, c in enumerate(every) if c.trial == -1)
+    first = next(i for i, c in enumerate(every) if c.trial == -5)
     assert np.all(np.diff(numbers[first:]) == 1) and np.all(np.diff(numbers[:first]) >= 1)
     assert np.all(np.diff([c.t for c in every]) > 0)
     enabling = [c for c in every if c.trial == -2]
+    check = [c for c in every if c.trial == -5]
     calibration = [c for c in every if c.trial == -1]
-    assert enabling and calibration
-    assert all(c.lam_dot == 0 and not c.output for c in enabling + calibration)
-    assert every[0].trial == -2 and every[len(enabling)].trial == -1
+    assert enabling and check and calibration
+    assert all(c.lam_dot == 0 and not c.output for c in enabling + check + calibration)
+    assert every[0].trial == -2 and every[len(enabling)].trial == -5
+    assert every[len(enabling) + len(check)].trial == -1
     cycles = [c for c in every if c.trial >= 0]
     truth = [p for c, p in zip(every, truth, strict=True) if c.trial >= 0]
     assert len(cycles) == sum(r.position.size for r in res.trials)
@@ -158,10 +163,13 @@ def test_the_report_reads_the_figures_back_from_the_log(learned: Learned,
     assert [(t.index, t.max_mm, t.rms_mdeg) for t in report.trials] == [
         (r.index, r.max_mm, r.rms_mdeg) for r in learned.result.trials]
     assert report.metadata["plan"] == "two-fast"
+    # the tracker sees the truth to within its noise and lag, and the registration's error of
+    # the reflector offset (the TCP it maps the reflector to is off by that much)
+    offset = read_registration(registration_of(load_cabinet(builtin_cabinet()))).registration
+    slack = 1e3 * float(np.linalg.norm(offset.offset - np.array(CELL.reflector_offset_m)))
     for t, r in zip(report.trials, learned.result.trials, strict=True):
-        # the tracker sees the truth to within its noise and lag
-        assert abs(t.tracker_max_mm - r.max_mm) < 0.3 * r.max_mm
-        assert abs(t.tracker_rms_mm - r.rms_mm) < 0.3 * r.rms_mm
+        assert abs(t.tracker_max_mm - r.max_mm) < 0.3 * r.max_mm + slack
+        assert abs(t.tracker_rms_mm - r.rms_mm) < 0.3 * r.rms_mm + slack
     text = format_report(report)
     assert "figures on the plant's true TCP" in text and "the tracker's view" in text
     bad = tmp_path / "bad.mcap"
@@ -171,10 +179,10 @@ def test_the_report_reads_the_figures_back_from_the_log(learned: Learned,
     from hil.log.plots import session_series
 
     series = session_series(learned.result.log.path)
-    assert [b.index for b in series.trials] == [-2, -1, 0, 1]
-    assert series.trials[2].start_s == 0.0
-    assert series.trials[1].end_s == pytest.approx(0.0, abs=1e-9)  # ends where trial 0 starts
-    for band, r in zip(series.trials[2:], learned.result.trials, strict=True):
+    assert [b.index for b in series.trials] == [-2, -5, -1, 0, 1]
+    assert series.trials[3].start_s == 0.0
+    assert series.trials[2].end_s == pytest.approx(0.0, abs=1e-9)  # ends where trial 0 starts
+    for band, r in zip(series.trials[3:], learned.result.trials, strict=True):
         assert band.max_mm == pytest.approx(r.max_mm, rel=1e-9)
     out = tmp_path / "session.png"
     assert main(["report", str(learned.result.log.path), "--plot", str(out)]) == 0
@@ -191,7 +199,7 @@ def test_the_table_as_pure_feedforward(learned: Learned, tmp_path: Path) -> None
     """Experiment 2 in small, from the first session's log: no learning, the table applied;
     the log is not touched."""
     plan = tmp_path / "ff.toml"
-    plan.write_text('ilc_table = "required"\n[ilc]\nt_d = 0.05\n[calibration]\nsettle_s = 0.4\n'
+    plan.write_text('ilc_table = "required"\n[ilc]\nt_d = 0.05\n[calibration]\nsettle_s = 1.0\n'
                     'iterations = 2\n[[trial]]\nspeed = 0.12\nlearning = false\n')
     assert learned.result.log is not None
     source = learned.result.log.path
@@ -254,7 +262,7 @@ def test_the_session_moves_an_arm_that_is_elsewhere_to_the_start_then_calibrates
     then the calibration and a whole trial, as from the start. The embedded rig of a session
     starts the arm at the path's start: no move, and a line saying so."""
     from hil.cycle_record import Phase
-    from hil.embedded import EmbeddedRig, session_tracker
+    from hil.embedded import EmbeddedRig, cell_tracker
     from hil.motion import AT_START_RAD, MOVE_RAD_S
     from hil.session import run_session
     from hil.session_setup import prepare_session
@@ -262,12 +270,13 @@ def test_the_session_moves_an_arm_that_is_elsewhere_to_the_start_then_calibrates
     (tmp_path / "plan.toml").write_text(MOVE_PLAN)
     log = tmp_path / "s.mcap"
     lines: list[str] = []
-    session = prepare_session(load_cabinet(builtin_cabinet()),
-                              SessionOptions(load_experiment(tmp_path / "plan.toml"), log=log),
-                              say=lines.append)
+    cabinet = load_cabinet(builtin_cabinet())
+    session = prepare_session(cabinet, SessionOptions(
+        load_experiment(tmp_path / "plan.toml"), log=log,
+        registration=registration_of(cabinet)), say=lines.append)
     away = np.array([0.2, -0.1, 0.08, 0.15, -0.1, 0.12])
     rig = EmbeddedRig(session.cabinet, start=list(session.start + away),
-                      tracker=session_tracker(1))
+                      tracker=cell_tracker(session.cabinet, 1))
     res = run_session(session, rig)
     assert res.stopped is None and res.calibration is not None, (res.stopped, lines)
     (trial,) = res.trials
@@ -280,7 +289,7 @@ def test_the_session_moves_an_arm_that_is_elsewhere_to_the_start_then_calibrates
     topics, _ = read_log(log)
     every = topics["/hil/cycle"]
     phases = list(dict.fromkeys(c.trial for c in every))
-    assert phases == [Phase.ENABLING, Phase.TO_START, Phase.CALIBRATION, 0]
+    assert phases == [Phase.ENABLING, Phase.TO_START, Phase.CHECK, Phase.CALIBRATION, 0]
     moving = [c for c in every if c.trial == Phase.TO_START]
     assert len(moving) == pytest.approx((1.875 * 0.2 / MOVE_RAD_S + 2 * 0.5) / 1e-3, abs=20)
     assert max(np.abs(c.qd).max() for c in moving) < 1.2 * MOVE_RAD_S

@@ -46,14 +46,6 @@ class Probe(UdpTrackerSource):
 
 
 @pytest.fixture
-def tx() -> Iterator[socket.socket]:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind((LOOPBACK, 0))
-    yield sock
-    sock.close()
-
-
-@pytest.fixture
 def clock() -> FakeClock:
     return FakeClock()
 

@@ -1,10 +1,10 @@
 """``hil tracker register`` on the embedded rig: the virtual tracker placed in the cell, the
 registration that finds it again, its refusals, and its file.
 
-A registration run is ~35 s of simulated motion (the arm from home to the first pose, then six
-poses with the session's 0.25 rad/s joint move): the tests use a compact six-pose set
-(condition number 19) instead of the default twelve poses (~290 s). Measured numbers and the
-reasons for the bounds: docs/tracker-registration.md.
+A registration run is ~45 s of simulated motion (the arm from home to the first pose, then the
+eight poses of the compact set with the session's 0.25 rad/s joint move) instead of the default
+twelve poses (~300 s). Measured numbers and the reasons for the bounds:
+docs/tracker-registration.md.
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from hil.cli import builtin_cabinet, main
 from hil.embedded import EmbeddedRig
 from hil.model.description import load_robot
 from hil.motion import JointMove
-from hil.registration import RegistrationError, dump_registration, read_registration
+from hil.registration import RegistrationError, compact_poses
+from hil.registration_file import dump_registration, read_registration
 from hil.tracker_register import RegisterOptions, load_poses, prepare_registration, run_registration
 from sim_target.fault_spec import parse_fault_arg
 from sim_target.profile import PROFILE_DIR, load_profile
@@ -45,16 +46,27 @@ position_m = [2.6, 1.5, 0.5]
 rpy_deg = [1.0, -2.0, 30.0]
 reflector_offset_m = [0.002, -0.003, 0.004]
 """
-#: Six poses near one another (deg): 19 s of moves, condition number 19.1.
+#: The registrations of the ``registered`` fixture take 45-60 s of wall time each, more on a
+#: loaded machine: the first test that asks for them waits for both.
+REGISTERED_TIMEOUT = 400
+#: A pose file: six poses near one another (deg).
 POSES = """unit = "deg"
 poses = [[-19, 40, -67, 44, 26, -13], [2, 39, -57, 37, 49, -22], [10, 37, -72, 12, 70, -41],
          [14, 36, -61, 6, 40, -45], [0, 39, -49, -29, 27, -28], [-11, 20, -48, -30, 37, 3]]
 """
 
 
-def _files(folder: Path, plant: str) -> tuple[Path, Path]:
+def _files(folder: Path, plant: str, *, tracker: str = TRACKER,
+           kinematics: bool = True) -> tuple[Path, Path]:
+    """The plant profile with ``tracker`` appended (without its [kinematics] deviations if
+    not ``kinematics``), and the pose file ``POSES``."""
+    text = (PROFILE_DIR / f"{plant}.toml").read_text()
+    if not kinematics:
+        text = text.replace("origin_sigma_mm = 0.2", "origin_sigma_mm = 0.0").replace(
+            "offset_sigma_deg = 0.02", "offset_sigma_deg = 0.0")
+        assert "origin_sigma_mm = 0.0" in text and "offset_sigma_deg = 0.0" in text
     profile = folder / f"{plant}_placed.toml"
-    profile.write_text((PROFILE_DIR / f"{plant}.toml").read_text() + TRACKER)
+    profile.write_text(text + tracker)
     poses = folder / "poses.toml"
     poses.write_text(POSES)
     return profile, poses
@@ -73,18 +85,19 @@ def _errors(out: Path, profile: Path) -> tuple[float, float, float]:
 
 @pytest.fixture(scope="module")
 def registered(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Path, str]]:
-    """``hil tracker register --yes`` on the rigid plant: the registration file, the profile
-    (the truth) and what the command printed. (On the paper plant the nominal-kinematics solve
-    is off by millimetres, docs/tracker-registration.md: not a bound to test yet.)"""
+    """``hil tracker register --poses compact --yes`` on the rigid plant and on the paper plant
+    without its kinematic deviations: the registration file, the profile (the truth) and what
+    the command printed. (With the deviations the nominal kinematics are wrong by them, and so
+    is any registration on them, docs/tracker-registration.md: no bound to test.)"""
     out = {}
-    for plant in ("rigid",):
+    for plant, kinematics in (("rigid", True), ("paper", False)):
         folder = tmp_path_factory.mktemp(plant)
-        profile, poses = _files(folder, plant)
+        profile, _ = _files(folder, plant, kinematics=kinematics)
         target = folder / "registration.toml"
         buffer = io.StringIO()
         with contextlib.redirect_stdout(buffer):
-            code = main(["tracker", "register", "--profile", str(profile), "--poses", str(poses),
-                         "--out", str(target), "--yes"])
+            code = main(["tracker", "register", "--profile", str(profile), "--poses",
+                         "compact", "--out", str(target), "--yes"])
         assert code == 0, buffer.getvalue()
         out[plant] = (target, profile, buffer.getvalue())
     return out
@@ -151,13 +164,6 @@ def test_a_bad_tracker_table_is_refused_naming_the_key(table: dict[str, object],
         parse_placement(table, "profile.toml")
 
 
-def test_a_session_refuses_a_placed_tracker_until_sessions_apply_a_registration(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    profile, _ = _files(tmp_path, "paper")
-    assert main(["run", "--no-log", "--trials", "1", "--profile", str(profile)]) == 2
-    assert "does not apply a registration yet" in capsys.readouterr().err
-
-
 # -- the pose set, before anything moves ------------------------------------------------------
 
 def test_a_pose_file_in_degrees_or_radians(tmp_path: Path) -> None:
@@ -202,21 +208,43 @@ def test_refusals_before_anything_moves(tmp_path: Path,
 
 # -- the registration on the embedded rig -------------------------------------------------------
 
+@pytest.mark.timeout(REGISTERED_TIMEOUT)
 def test_registration_recovers_the_tracker_on_the_rigid_plant(
         registered: dict[str, tuple[Path, Path, str]]) -> None:
     """Without the plant's residuals (no kinematic deviations, no elasticity, no friction) the
-    nominal-kinematics solve finds the tracker within issue 16's 20 µm / 20 µrad (measured
-    1.5 µrad, 2.4 µm, 0.3 µm: the tracker's noise averaged over 500 samples a pose)."""
+    nominal-kinematics solve finds the tracker within issue 16's 20 µm / 20 µrad, and no sag
+    (docs/tracker-registration.md: the tracker's noise averaged over ~500 samples a pose)."""
     out, profile, printed = registered["rigid"]
     rotation, translation, offset = _errors(out, profile)
     assert rotation <= 20e-6 and translation <= 20e-6 and offset <= 20e-6, \
         (rotation, translation, offset)
     reg = read_registration(out).registration
     assert reg.rms < 5e-6 and reg.condition < 30
+    assert abs(reg.compliance) < 0.05, reg.compliance
     assert "residual RMS" in printed and "condition number" in printed
     assert "registration written:" in printed
 
 
+@pytest.mark.timeout(REGISTERED_TIMEOUT)
+def test_registration_sees_the_paper_plant_sag_under_gravity(
+        registered: dict[str, tuple[Path, Path, str]]) -> None:
+    """The paper plant without its kinematic deviations: elastic joints, friction, the
+    transmission error, a payload 0.5 kg heavier than the nominal. Its joints sag under gravity
+    by what the description's stiffness says (c ≈ 1; ~480 µrad on J2), which the solve models:
+    the tracker within 50 µrad / 50 µm (the transmission error at rest, 25-50 µrad a joint, is
+    the floor with eight poses), against 1.6 mrad / 1.1 mm for a solve that takes the encoders
+    as the link angles."""
+    out, profile, printed = registered["paper"]
+    rotation, translation, offset = _errors(out, profile)
+    assert rotation <= 50e-6 and translation <= 50e-6 and offset <= 50e-6, \
+        (rotation, translation, offset)
+    reg = read_registration(out).registration
+    assert 0.9 < reg.compliance < 1.15 and reg.rms < 60e-6, (reg.compliance, reg.rms)
+    assert "residual RMS" in printed and "condition number" in printed
+    assert "registration written:" in printed
+
+
+@pytest.mark.timeout(REGISTERED_TIMEOUT)
 def test_the_registration_file_round_trips(registered: dict[str, tuple[Path, Path, str]],
                                            tmp_path: Path) -> None:
     out, _, _ = registered["rigid"]
@@ -232,16 +260,15 @@ def test_the_registration_file_round_trips(registered: dict[str, tuple[Path, Pat
     for name in ("translation", "offset", "poses", "measurements", "residuals", "covariance"):
         np.testing.assert_array_equal(getattr(other, name), getattr(reg, name))
     assert other.condition == reg.condition
-    assert reg.poses.shape == (6, 6)
+    assert reg.poses.shape == (8, 6)
     # the poses are the encoders' at rest: within the cascade's error of the commanded ones
-    np.testing.assert_allclose(reg.poses, load_poses(out.parent / "poses.toml", load_robot()),
-                               atol=2e-3)
+    np.testing.assert_allclose(reg.poses, compact_poses(), atol=2e-3)
 
 
 def test_a_beam_break_at_a_pose_is_refused_naming_it(tmp_path: Path) -> None:
-    profile, poses_file = _files(tmp_path, "rigid")
+    profile, _ = _files(tmp_path, "rigid")
     cabinet = load_cabinet(builtin_cabinet())
-    prepared = prepare_registration(cabinet, RegisterOptions(poses_file=poses_file,
+    prepared = prepare_registration(cabinet, RegisterOptions(poses="compact",
                                                              out=tmp_path / "r.toml"),
                                     say=lambda s: None)
     robot, poses = prepared.robot, prepared.poses

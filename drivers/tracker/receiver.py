@@ -3,11 +3,13 @@
 :class:`TrackerSource` owns the policy (STYLE §2): host receive timestamps, the source and
 sender filters, decoding via :func:`drivers.tracker.codec.unpack`, duplicate removal, the
 reorder window and the rejection :class:`Counters`. A backend only implements
-:meth:`TrackerSource._recv_datagram`. :class:`UdpTrackerSource` is the UDP backend.
+:meth:`TrackerSource._recv_datagram`. :class:`UdpTrackerSource` is the UDP backend, with the
+kernel's receive timestamps where the platform gives them.
 
 Nothing here raises for a bad datagram (STYLE §6): each one is counted and dropped.
 
-Design notes: docs/receiver-reorder-window.md, docs/receiver-bounded-work.md.
+Design notes: docs/receiver-reorder-window.md, docs/receiver-bounded-work.md,
+docs/receiver-kernel-timestamps.md.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, Literal, NamedTuple, Self
 
 from drivers.errors import TrackerError
 from drivers.tracker.codec import HEADER, MAGIC, MAX_DATAGRAM, Datagram, PacketError, Sample, unpack
@@ -36,6 +38,16 @@ _HALF = 1 << 31
 _SENDER = slice(8, 12)  # the header's sender_id field (u32, little-endian)
 _SO_MEMINFO = 55  # Linux: getsockopt(SOL_SOCKET, SO_MEMINFO) -> u32[SK_MEMINFO_VARS]
 _MEMINFO = struct.Struct("<9I")  # ... of which index 8 is SK_MEMINFO_DROPS
+#: SOL_SOCKET option and control message (SCM_TIMESTAMPNS == SO_TIMESTAMPNS): the kernel's
+#: receive time; Python < 3.14 has no constant for it, Linux's value is 35
+_SO_TIMESTAMPNS: int | None = getattr(socket, "SO_TIMESTAMPNS",
+                                      35 if sys.platform == "linux" else None)
+_TIMESPEC = struct.Struct("@ll")  # struct timespec: tv_sec, tv_nsec (CLOCK_REALTIME)
+
+Timestamps = Literal["auto", "kernel", "user"]
+"""Receive timestamps of :class:`UdpTrackerSource`: the kernel's where the platform gives them
+(``auto``), the kernel's or refuse (``kernel``), the source's clock when a datagram is taken
+(``user``)."""
 
 
 @dataclass
@@ -45,7 +57,9 @@ class Counters:
     The codec reasons (``short`` … ``reserved``) count datagrams that failed to decode;
     ``lost`` counts sequence numbers never received; ``overflow`` counts datagrams the operating
     system dropped because the socket buffer was full (a flood; Linux only, else 0), whoever
-    sent them; ``samples`` counts delivered samples, every other field counts datagrams.
+    sent them; ``user_stamped`` counts datagrams that came without the kernel's receive
+    timestamp although it was on (stamped in user space instead; not a drop); ``samples``
+    counts delivered samples, every other field counts datagrams.
     """
 
     short: int = 0
@@ -64,6 +78,7 @@ class Counters:
     oversize: int = 0
     resync: int = 0
     overflow: int = 0
+    user_stamped: int = 0
     datagrams: int = 0
     samples: int = 0
 
@@ -71,21 +86,35 @@ class Counters:
     def rejected(self) -> int:
         """Datagrams received but dropped, for any reason (``lost`` and ``overflow``, never
         received, not included)."""
-        return sum(v for k, v in asdict(self).items()
-                   if k not in ("lost", "resync", "overflow", "datagrams", "samples"))
+        return sum(v for k, v in self.drops().items() if k not in ("lost", "overflow"))
 
     def as_dict(self) -> dict[str, int]:
         """The counters by name."""
         return asdict(self)
 
     def drops(self) -> dict[str, int]:
-        """The counters of datagrams not delivered, by reason (all but ``datagrams``,
-        ``samples`` and ``resync``; ``lost`` and ``overflow`` included)."""
+        """The counters of datagrams not delivered, by reason (all but :data:`DELIVERIES`;
+        ``lost`` and ``overflow`` included)."""
         return {k: v for k, v in asdict(self).items() if k not in DELIVERIES}
 
 
-#: the counters that count what was delivered, not what was dropped
-DELIVERIES = ("datagrams", "samples", "resync")
+#: the counters that count what was delivered and how, not what was dropped
+DELIVERIES = ("datagrams", "samples", "resync", "user_stamped")
+
+
+class Raw(NamedTuple):
+    """One datagram as a backend takes it.
+
+    Attributes:
+        data: its bytes (a backend reads at most ``max_datagram + 1``: one more tells oversize).
+        address: its source address.
+        realtime_ns: when it was received, on the realtime clock (``time.time_ns()``: the
+            kernel's stamp), ns; ``None``: not stamped (the policy takes its clock instead).
+    """
+
+    data: bytes
+    address: Address
+    realtime_ns: int | None = None
 
 
 @dataclass(frozen=True)
@@ -93,7 +122,8 @@ class Received:
     """A datagram as delivered: its decoded content and the host receive time.
 
     Attributes:
-        recv_ns: host receive time, ``clock()`` of the source (monotonic), ns.
+        recv_ns: host receive time on the source's ``clock`` (monotonic by default), ns: the
+            backend's stamp where it gives one (the kernel's), else when the read took it.
         datagram: the decoded datagram.
     """
 
@@ -120,8 +150,12 @@ class TrackerSource(ABC):
         reorder_window: held datagrams span at most this many sequence numbers (>= 1).
         max_hold: a gap is declared lost after the next datagram waited this long, s.
         resync_threshold: a jump larger than this (sequence numbers) resynchronises.
-        clock: host clock, ns (monotonic by default).
+        clock: host clock, ns (monotonic by default); receive times are on it.
     """
+
+    #: set by a backend that stamps every datagram: one that comes without a stamp is counted
+    #: in ``user_stamped``
+    _stamps_expected = False
 
     def __init__(
         self, *, source: tuple[str, int | None] | None = None, sender_id: int | None = None,
@@ -147,13 +181,23 @@ class TrackerSource(ABC):
         self._recent: deque[int] = deque(maxlen=4 * reorder_window)  # delivered sequences
         self._recent_set: set[int] = set()
         self._last_raw: bytes | None = None  # the last datagram taken (held or delivered)
+        self._last_recv_ns = clock()  # receive times never go back, nor before the opening
         self._closed = False
 
     # -- the backend hook -------------------------------------------------------------------
     @abstractmethod
-    def _recv_datagram(self, timeout: float) -> tuple[bytes, Address] | None:
-        """Return one raw datagram and its source address, waiting up to ``timeout`` s
-        (0 = do not wait), or ``None`` if there is none."""
+    def _recv_datagram(self, timeout: float) -> Raw | tuple[bytes, Address] | None:
+        """Take one datagram; the only thing a backend implements (as python-can's
+        ``_recv_internal``): :meth:`read_datagrams` owns the time stamps, filters and order.
+
+        Args:
+            timeout: seconds to wait for a datagram; 0 = do not wait.
+
+        Returns:
+            the datagram, its source address and, if the backend has one, its receive time on
+            the realtime clock (a :class:`Raw`; a plain ``(data, address)`` pair has none), or
+            ``None`` if there is none within ``timeout``.
+        """
 
     def _close(self) -> None:  # noqa: B027 - optional hook
         """Release the backend's resources; called once by :meth:`close`."""
@@ -164,6 +208,12 @@ class TrackerSource(ABC):
         return None
 
     # -- public policy ----------------------------------------------------------------------
+    @property
+    def timestamping(self) -> str:
+        """Where the receive times come from, in words (e.g. ``"kernel (SO_TIMESTAMPNS)"``,
+        or ``"user space"`` and why); a backend that stamps says so."""
+        return "user space"
+
     @property
     def buffered(self) -> int:
         """Datagrams held in the reorder window (never more than ``reorder_window - 1``)."""
@@ -193,7 +243,9 @@ class TrackerSource(ABC):
                 break
             wait = 0.0
             taken += 1
-            self._accept(got[0], got[1], self._clock(), out)
+            raw = Raw(*got)
+            recv_ns, now = self._stamp(raw.realtime_ns)
+            self._accept(raw.data, raw.address, recv_ns, now, out)
         if taken:
             dropped = self._dropped()
             if dropped is not None:
@@ -228,7 +280,27 @@ class TrackerSource(ABC):
         host, port = self.source
         return bool(address[0] == host and (port is None or address[1] == port))
 
-    def _accept(self, data: bytes, address: Address, recv_ns: int, out: list[Received]) -> None:
+    def _stamp(self, realtime_ns: int | None) -> tuple[int, int]:
+        """A datagram's receive time and the time it is taken, on the source's clock, ns: for
+        one with a realtime stamp, its age on the realtime clock taken from now, kept between
+        the previous receive time and now (a stepped realtime clock goes no further)."""
+        if realtime_ns is None:
+            now_ns = recv_ns = self._clock()
+            if self._stamps_expected:
+                self.counters.user_stamped += 1
+        else:
+            # the realtime clock first: a delay before the source's clock is read makes the
+            # stamp late, never early (the resampler's lower envelope takes early for truth)
+            age_ns = max(0, time.time_ns() - realtime_ns)
+            now_ns = self._clock()
+            recv_ns = min(now_ns, max(self._last_recv_ns, now_ns - age_ns))
+        self._last_recv_ns = recv_ns
+        return recv_ns, now_ns
+
+    def _accept(self, data: bytes, address: Address, recv_ns: int, taken_ns: int,
+                out: list[Received]) -> None:
+        """Filter, decode and sequence one datagram received at ``recv_ns`` and taken at
+        ``taken_ns`` (the reorder window's hold runs from when it was taken), ns."""
         c = self.counters
         if not self._source_ok(address):
             c.foreign_source += 1
@@ -249,7 +321,7 @@ class TrackerSource(ABC):
         except PacketError as exc:
             setattr(c, exc.reason, getattr(c, exc.reason) + 1)
             return
-        if self._sequence(_Held(recv_ns, d, recv_ns), out):
+        if self._sequence(_Held(recv_ns, d, taken_ns), out):
             self._last_raw = data
 
     def _sequence(self, item: _Held, out: list[Received]) -> bool:
@@ -352,18 +424,25 @@ class UdpTrackerSource(TrackerSource):
         sender_id: accepted sender id, or ``None`` for any.
         max_datagram: larger datagrams are counted as ``oversize``, bytes.
         max_per_read: at most this many datagrams are taken per :meth:`read`.
+        timestamps: receive times from the kernel (``SO_TIMESTAMPNS``: when the datagram
+            arrived) or from ``clock`` when a read takes it (up to a read interval late): see
+            :data:`Timestamps`; ``auto`` warns when it falls back to user space.
         **kwargs: the other :class:`TrackerSource` options (``reorder_window``, ``max_hold``,
             ``resync_threshold``, ``clock``).
 
     Raises:
-        TrackerError: the socket cannot be bound (wraps the ``OSError``).
+        TrackerError: the socket cannot be bound (wraps the ``OSError``), or ``kernel``
+            timestamps were asked for and the platform cannot give them.
     """
 
     def __init__(
         self, bind: tuple[str, int] = ("127.0.0.1", 0),
         source: tuple[str, int | None] = ("127.0.0.1", None), sender_id: int | None = None,
-        max_datagram: int = MAX_DATAGRAM, max_per_read: int = 64, **kwargs: Any,
+        max_datagram: int = MAX_DATAGRAM, max_per_read: int = 64,
+        timestamps: Timestamps = "auto", **kwargs: Any,
     ) -> None:
+        if timestamps not in ("auto", "kernel", "user"):
+            raise ValueError(f"timestamps must be 'auto', 'kernel' or 'user', not {timestamps!r}")
         super().__init__(source=source, sender_id=sender_id, max_datagram=max_datagram,
                          max_per_read=max_per_read, **kwargs)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -376,6 +455,25 @@ class UdpTrackerSource(TrackerSource):
         self._sock = sock
         self._timeout: float | None = None
         self._bufsize = max_datagram + 1  # one more byte tells an oversize datagram
+        self._ancbufsize = 0  # > 0: kernel timestamps on, received with recvmsg
+        self._timestamping = "user space"
+        if timestamps == "user":
+            return
+        why = _kernel_timestamps(sock)
+        if why is None:
+            self._ancbufsize = socket.CMSG_SPACE(_TIMESPEC.size)
+            self._stamps_expected = True
+            self._timestamping = "kernel (SO_TIMESTAMPNS)"
+        elif timestamps == "kernel":
+            sock.close()
+            self._closed = True
+            raise TrackerError(f"kernel receive timestamps asked for, but {why}")
+        else:
+            self._timestamping = f"user space: {why}"
+            warnings.warn(f"tracker receive times are taken in user space ({why}): when the "
+                          "control cycle reads the socket, up to a cycle after the datagram "
+                          "arrived, which the resampler sees as latency jitter", RuntimeWarning,
+                          stacklevel=2)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -383,15 +481,23 @@ class UdpTrackerSource(TrackerSource):
         host, port = self._sock.getsockname()[:2]
         return str(host), int(port)
 
-    def _recv_datagram(self, timeout: float) -> tuple[bytes, Address] | None:
+    @property
+    def timestamping(self) -> str:
+        return self._timestamping
+
+    def _recv_datagram(self, timeout: float) -> Raw | None:
         if timeout != self._timeout:
             self._sock.settimeout(timeout if timeout > 0 else 0.0)
             self._timeout = timeout
         try:
-            data, address = self._sock.recvfrom(self._bufsize)
+            if not self._ancbufsize:
+                return Raw(*self._sock.recvfrom(self._bufsize))
+            # a datagram longer than the buffer comes truncated (MSG_TRUNC) to max_datagram + 1
+            # bytes, which the policy counts as oversize, as from recvfrom
+            data, ancdata, _flags, address = self._sock.recvmsg(self._bufsize, self._ancbufsize)
         except (BlockingIOError, TimeoutError, ConnectionError):
             return None
-        return data, address
+        return Raw(data, address, _kernel_ns(ancdata))
 
     def _dropped(self) -> int | None:
         """The kernel's drop count of the socket (``SK_MEMINFO_DROPS``), Linux only."""
@@ -405,3 +511,25 @@ class UdpTrackerSource(TrackerSource):
 
     def _close(self) -> None:
         self._sock.close()
+
+
+def _kernel_timestamps(sock: socket.socket) -> str | None:
+    """Turn the kernel's receive timestamps on for ``sock``; None if on, else why not."""
+    if _SO_TIMESTAMPNS is None:
+        return f"SO_TIMESTAMPNS is not available on {sys.platform}"
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError as exc:
+        return f"setsockopt(SO_TIMESTAMPNS) failed: {exc}"
+    return None
+
+
+def _kernel_ns(ancdata: list[tuple[int, int, bytes]]) -> int | None:
+    """The kernel's receive time in the control messages of ``recvmsg``, CLOCK_REALTIME ns;
+    None if there is none (or it was truncated)."""
+    for level, kind, payload in ancdata:
+        if (level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS
+                and len(payload) >= _TIMESPEC.size):
+            sec, nsec = _TIMESPEC.unpack_from(payload)
+            return int(sec) * 1_000_000_000 + int(nsec)
+    return None

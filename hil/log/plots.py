@@ -26,7 +26,8 @@ from hil.log.report import read_log
 
 #: The bands of the cycles of no trial (``hil/cycle_record.py``), as the time view labels them.
 PHASE_LABELS: dict[int, str] = {Phase.CALIBRATION: "calibration", Phase.ENABLING: "enabling",
-                                Phase.QUICK_STOP: "stop", Phase.TO_START: "to start"}
+                                Phase.QUICK_STOP: "stop", Phase.TO_START: "to start",
+                                Phase.CHECK: "registration check"}
 #: Deviation gain of the 3-D view (Fig. 4 amplifies the deviation 50×).
 GAIN = 50.0
 DPI = 120
