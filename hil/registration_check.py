@@ -22,6 +22,9 @@ from hil.tracker_frame import TrackerFrame
 #: The quick check waits up to this many averaging windows for valid tracker estimates (a
 #: free-running tracker's clock may still be settling).
 CHECK_PATIENCE = 5
+#: How long the quick check holds before it averages (s): the move to the start ended in a
+#: 0.5 s hold already, and its bound (1 mm) is far above what stick-slip at rest moves.
+CHECK_SETTLE_S = 0.3
 
 
 def check_tracker_id(session: PreparedSession, senders: Set[int]) -> None:
@@ -36,11 +39,11 @@ def check_tracker_id(session: PreparedSession, senders: Set[int]) -> None:
 
 def measure_registration(session: PreparedSession, cycle: ControlCycle, frame: TrackerFrame,
                          hold: Callable[[], Measured], dt: float) -> float:
-    """Hold at rest (``hold``: one cycle at the calibration pose) for the calibration's
-    ``settle_s``, average ``average_s`` of valid estimates and the encoders, and return how
+    """Hold at rest (``hold``: one cycle at the calibration pose) for ``CHECK_SETTLE_S``,
+    average the calibration's ``average_s`` of valid estimates and the encoders, and return how
     far (m) the tracker sees the TCP from where the registration puts it."""
     cal = session.options.experiment.calibration
-    settle, average = round(cal.settle_s / dt), max(1, round(cal.average_s / dt))
+    settle, average = round(CHECK_SETTLE_S / dt), max(1, round(cal.average_s / dt))
     seen: list[np.ndarray] = []
     angles: list[np.ndarray] = []
     limit = settle + CHECK_PATIENCE * average

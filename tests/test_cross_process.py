@@ -747,7 +747,7 @@ def test_nanotec_sim_target_stops_cleanly_on_sigterm(nanotec_session: Shell) -> 
 
 EXTERNAL_TRACKER = "127.0.0.1:5555"  # loopback of the private namespace
 EXTERNAL_COMMAND_TIMEOUT = 120  # s; the session itself takes ~25 s wall
-REGISTER_TIMEOUT = 200  # s; the registration (compact set) ~50 s wall, more on a loaded machine
+REGISTER_TIMEOUT = 150  # s; the registration (six poses) ~25 s wall, more on a loaded machine
 EXTERNAL_SHELL_TIMEOUT = 360  # s
 # Two trials as short as they stay meaningful: the default path at 0.25 trials/s (a lap in 4 s,
 # the joints at most ~3.3 rad/s, below every velocity limit), two calibration iterations with a
@@ -763,6 +763,13 @@ iterations = 2
 speed = 0.25
 [[trial]]
 speed = 0.25
+"""
+#: The external registration's poses: six near the robot's home, where sim-target's arm starts
+#: (12 s of moves from there, condition number 19.4; the compact set takes twice as long).
+EXTERNAL_POSES = """\
+unit = "deg"
+poses = [[-21, 23, -63, -26, 25, 27], [-14, 29, -57, -21, 26, 35], [-1, 34, -69, -28, 38, 35],
+         [10, 24, -80, -18, 49, 31], [7, -1, -56, 6, 28, 55], [16, 9, -66, 14, 20, 65]]
 """
 TABLE_HEAD = re.compile(r"^trial\s+λ̇ \(1/s\)\s+ILC\s+‖e‖∞ \(mm\)")
 TABLE_ROW = re.compile(r"^\s*(\d+)\s+([0-9.]+)\s+(on|off|frozen|\S+)\s+([0-9.]+)\s+([0-9.]+)\s")
@@ -787,7 +794,7 @@ def external_cabinet(folder: Path) -> Path:
 # socket (it ticks at processing time, not at reception: a 300 ms SIGSTOP of sim-target at 4 ms
 # faults every drive with EMCY 0x8700 although the master sent every SYNC). On a loaded 2-core
 # machine that happens now and then: a session stopped by exactly that is run once more.
-SYNC_LOST = "EMCY 0x8700 (sync controller)"
+SYNC_LOST = re.compile(r"EMCY 0x8700[ :(]+sync controller")  # a session's and a registration's
 
 
 def _external_attempt(d: Path) -> Shell:
@@ -796,11 +803,13 @@ def _external_attempt(d: Path) -> Shell:
     plan.write_text(EXTERNAL_PLAN)
     cab = q(cabinet)
     registration = q(d / "registration.toml")
+    poses = d / "poses.toml"
+    poses.write_text(EXTERNAL_POSES)
     body = start_sim_target(d, cabinet, f" --tracker {EXTERNAL_TRACKER}")
     body += 'if [ "$ready" = 1 ]; then\n'
     # the tracker is registered first, as on a rig: the virtual one stands 3 m away, turned
     body += command(d, "register", hil(f"tracker register --external --yes --cabinet {cab} "
-                                       f"--poses compact --tracker-listen {EXTERNAL_TRACKER} "
+                                       f"--poses {q(poses)} --tracker-listen {EXTERNAL_TRACKER} "
                                        f"--out {registration}"),
                     timeout=REGISTER_TIMEOUT)
     body += command(d, "run", hil(f"run --external --yes --cabinet {cab} --plan {q(plan)} "
@@ -823,10 +832,11 @@ def external_session(tmp_path_factory: pytest.TempPathFactory) -> Shell:
     assert {a.plant for a in config.axes} == {"paper"}, [a.plant for a in config.axes]
     shell = _external_attempt(d)
     stalled = [name for name in ("register", "run")
-               if shell.rc(name) == 1 and SYNC_LOST in shell.text(f"{name}.out")]
+               if shell.rc(name) == 1 and SYNC_LOST.search(shell.text(f"{name}.out"))]
     if stalled:
         first = shell.text(f"{stalled[0]}.out")
-        stop = next((line for line in first.splitlines() if "stopped at" in line), SYNC_LOST)
+        stop = next((line for line in first.splitlines() if "stopped at" in line
+                     or SYNC_LOST.search(line)), SYNC_LOST.pattern)
         warnings.warn(f"external session stopped by a SYNC loss (host stall), run again: {stop}",
                       stacklevel=1)
         shell = _external_attempt(tmp_path_factory.mktemp("external_again"))

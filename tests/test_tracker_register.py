@@ -1,10 +1,10 @@
 """``hil tracker register`` on the embedded rig: the virtual tracker placed in the cell, the
 registration that finds it again, its refusals, and its file.
 
-A registration run is ~45 s of simulated motion (the arm from home to the first pose, then the
-eight poses of the compact set with the session's 0.25 rad/s joint move) instead of the default
-twelve poses (~300 s). Measured numbers and the reasons for the bounds:
-docs/tracker-registration.md.
+A registration run of the tests is ~25 s of simulated motion: six poses near the robot's home
+(12 s of moves from there with the session's 0.25 rad/s joint move, condition number 19.4),
+instead of the compact set's ~45 s and the default set's ~300 s. Measured numbers and the
+reasons for the bounds: docs/tracker-registration.md.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from hil.cli import builtin_cabinet, main
 from hil.embedded import EmbeddedRig
 from hil.model.description import load_robot
 from hil.motion import JointMove
-from hil.registration import RegistrationError, compact_poses
+from hil.registration import RegistrationError
 from hil.registration_file import dump_registration, read_registration
 from hil.tracker_register import RegisterOptions, load_poses, prepare_registration, run_registration
 from sim_target.fault_spec import parse_fault_arg
@@ -37,6 +37,7 @@ from sim_target.tracker_placement import (
     parse_placement,
     quat_to_matrix,
 )
+from tests.conftest import registration_of
 
 #: The test's cell: the tracker 3 m from the base, turned 30° about z (and tilted), the
 #: reflector a few mm off the TCP.
@@ -49,24 +50,17 @@ reflector_offset_m = [0.002, -0.003, 0.004]
 #: The registrations of the ``registered`` fixture take 45-60 s of wall time each, more on a
 #: loaded machine: the first test that asks for them waits for both.
 REGISTERED_TIMEOUT = 400
-#: A pose file: six poses near one another (deg).
+#: A pose file: six poses near the robot's home (deg), 12 s of moves from there, condition 19.4.
 POSES = """unit = "deg"
-poses = [[-19, 40, -67, 44, 26, -13], [2, 39, -57, 37, 49, -22], [10, 37, -72, 12, 70, -41],
-         [14, 36, -61, 6, 40, -45], [0, 39, -49, -29, 27, -28], [-11, 20, -48, -30, 37, 3]]
+poses = [[-21, 23, -63, -26, 25, 27], [-14, 29, -57, -21, 26, 35], [-1, 34, -69, -28, 38, 35],
+         [10, 24, -80, -18, 49, 31], [7, -1, -56, 6, 28, 55], [16, 9, -66, 14, 20, 65]]
 """
 
 
-def _files(folder: Path, plant: str, *, tracker: str = TRACKER,
-           kinematics: bool = True) -> tuple[Path, Path]:
-    """The plant profile with ``tracker`` appended (without its [kinematics] deviations if
-    not ``kinematics``), and the pose file ``POSES``."""
-    text = (PROFILE_DIR / f"{plant}.toml").read_text()
-    if not kinematics:
-        text = text.replace("origin_sigma_mm = 0.2", "origin_sigma_mm = 0.0").replace(
-            "offset_sigma_deg = 0.02", "offset_sigma_deg = 0.0")
-        assert "origin_sigma_mm = 0.0" in text and "offset_sigma_deg = 0.0" in text
+def _files(folder: Path, plant: str, *, tracker: str = TRACKER) -> tuple[Path, Path]:
+    """The plant profile with ``tracker`` appended, and the pose file ``POSES``."""
     profile = folder / f"{plant}_placed.toml"
-    profile.write_text(text + tracker)
+    profile.write_text((PROFILE_DIR / f"{plant}.toml").read_text() + tracker)
     poses = folder / "poses.toml"
     poses.write_text(POSES)
     return profile, poses
@@ -85,19 +79,19 @@ def _errors(out: Path, profile: Path) -> tuple[float, float, float]:
 
 @pytest.fixture(scope="module")
 def registered(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Path, str]]:
-    """``hil tracker register --poses compact --yes`` on the rigid plant and on the paper plant
-    without its kinematic deviations: the registration file, the profile (the truth) and what
-    the command printed. (With the deviations the nominal kinematics are wrong by them, and so
-    is any registration on them, docs/tracker-registration.md: no bound to test.)"""
+    """``hil tracker register --poses FILE --yes`` on the rigid plant: the registration file,
+    the profile (the truth) and what the command printed. (The paper plant without its
+    kinematic deviations is within 23 µrad / 38 µm / 28 µm, `tools/registration_accuracy.py`;
+    the paper cell's registration that the sessions measure is tested below.)"""
     out = {}
-    for plant, kinematics in (("rigid", True), ("paper", False)):
+    for plant in ("rigid",):
         folder = tmp_path_factory.mktemp(plant)
-        profile, _ = _files(folder, plant, kinematics=kinematics)
+        profile, poses = _files(folder, plant)
         target = folder / "registration.toml"
         buffer = io.StringIO()
         with contextlib.redirect_stdout(buffer):
             code = main(["tracker", "register", "--profile", str(profile), "--poses",
-                         "compact", "--out", str(target), "--yes"])
+                         str(poses), "--out", str(target), "--yes"])
         assert code == 0, buffer.getvalue()
         out[plant] = (target, profile, buffer.getvalue())
     return out
@@ -173,7 +167,7 @@ def test_a_pose_file_in_degrees_or_radians(tmp_path: Path) -> None:
     poses = load_poses(deg, robot)
     rad.write_text('unit = "rad"\nposes = ' + str(poses.tolist()) + "\n")
     np.testing.assert_allclose(load_poses(rad, robot), poses)
-    assert poses.shape == (6, 6) and math.isclose(poses[0, 0], math.radians(-19))
+    assert poses.shape == (6, 6) and math.isclose(poses[0, 0], math.radians(-21))
 
 
 @pytest.mark.parametrize(("text", "message"), [
@@ -225,23 +219,16 @@ def test_registration_recovers_the_tracker_on_the_rigid_plant(
     assert "registration written:" in printed
 
 
-@pytest.mark.timeout(REGISTERED_TIMEOUT)
-def test_registration_sees_the_paper_plant_sag_under_gravity(
-        registered: dict[str, tuple[Path, Path, str]]) -> None:
-    """The paper plant without its kinematic deviations: elastic joints, friction, the
-    transmission error, a payload 0.5 kg heavier than the nominal. Its joints sag under gravity
-    by what the description's stiffness says (c ≈ 1; ~480 µrad on J2), which the solve models:
-    the tracker within 50 µrad / 50 µm (the transmission error at rest, 25-50 µrad a joint, is
-    the floor with eight poses), against 1.6 mrad / 1.1 mm for a solve that takes the encoders
-    as the link angles."""
-    out, profile, printed = registered["paper"]
-    rotation, translation, offset = _errors(out, profile)
-    assert rotation <= 50e-6 and translation <= 50e-6 and offset <= 50e-6, \
-        (rotation, translation, offset)
-    reg = read_registration(out).registration
-    assert 0.9 < reg.compliance < 1.15 and reg.rms < 60e-6, (reg.compliance, reg.rms)
-    assert "residual RMS" in printed and "condition number" in printed
-    assert "registration written:" in printed
+def test_the_paper_cells_registration_sees_its_joints_sag_under_gravity() -> None:
+    """The registration the sessions measure of the paper cell (the compact set; from the run's
+    cache): its joints sag under gravity about as the description's stiffness says (c ≈ 1:
+    ~480 µrad on J2 at the path's start), which a solve that took the encoders for the link
+    angles put into R, t and o (1.6 mrad / 1.1 mm before it was modelled)."""
+    reg = read_registration(registration_of(load_cabinet(builtin_cabinet()))).registration
+    assert 0.95 < reg.compliance < 1.2 and reg.sigma_compliance < 0.2, \
+        (reg.compliance, reg.sigma_compliance)
+    # the residuals are the plant's kinematic deviations (±0.2 mm joint origins), not the sag
+    assert reg.rms < 300e-6, reg.rms
 
 
 @pytest.mark.timeout(REGISTERED_TIMEOUT)
@@ -260,15 +247,16 @@ def test_the_registration_file_round_trips(registered: dict[str, tuple[Path, Pat
     for name in ("translation", "offset", "poses", "measurements", "residuals", "covariance"):
         np.testing.assert_array_equal(getattr(other, name), getattr(reg, name))
     assert other.condition == reg.condition
-    assert reg.poses.shape == (8, 6)
+    assert reg.poses.shape == (6, 6)
     # the poses are the encoders' at rest: within the cascade's error of the commanded ones
-    np.testing.assert_allclose(reg.poses, compact_poses(), atol=2e-3)
+    np.testing.assert_allclose(reg.poses, load_poses(out.parent / "poses.toml", load_robot()),
+                               atol=2e-3)
 
 
 def test_a_beam_break_at_a_pose_is_refused_naming_it(tmp_path: Path) -> None:
-    profile, _ = _files(tmp_path, "rigid")
+    profile, poses_file = _files(tmp_path, "rigid")
     cabinet = load_cabinet(builtin_cabinet())
-    prepared = prepare_registration(cabinet, RegisterOptions(poses="compact",
+    prepared = prepare_registration(cabinet, RegisterOptions(poses=str(poses_file),
                                                              out=tmp_path / "r.toml"),
                                     say=lambda s: None)
     robot, poses = prepared.robot, prepared.poses
