@@ -217,8 +217,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         experiment, table_in=Path(args.ilc_table) if args.ilc_table else None,
         table_out=Path(args.table_out) if args.table_out else None, trials=args.trials,
         placement=args.placement, log=log, live=live, recover=args.recover,
-        **_registration_options(args, cabinet))
-    session = prepare_session(cabinet, options, say=lambda s: print(s, flush=True))
+        **_registration_options(args))
+    # external: none given is refused (prepare_session); embedded: the cell's, once the rest
+    # of the session has passed its checks
+    session = prepare_session(cabinet, options, say=lambda s: print(s, flush=True),
+                              registration=None if args.external else (
+                                  lambda: _cell_registration(args, cabinet)))
     bind = (listen[0], listen[1] or 0)
     rig: Rig
     if args.external:  # every check is behind us: ask, then build the master
@@ -251,25 +255,29 @@ def cmd_run(args: argparse.Namespace) -> int:
     return EXIT_INTERRUPTED if result.interrupted else 0
 
 
-def _registration_options(args: argparse.Namespace, cabinet: CabinetConfig) -> dict[str, Any]:
-    """``hil run``'s registration options; the embedded cell's registration from the cache
-    (measured there first if it is not) when none is given."""
+def _registration_options(args: argparse.Namespace) -> dict[str, Any]:
+    """``hil run``'s registration options."""
     if not args.registration_max_age_days > 0:
         raise ConfigError(f"--registration-max-age-days {args.registration_max_age_days:g}: "
                           "must be > 0")
     if not args.registration_check_mm > 0:
         raise ConfigError(f"--registration-check-mm {args.registration_check_mm:g}: must be > "
                           "0 (mm)")
-    max_age = args.registration_max_age_days * 86400.0
-    path = Path(args.registration) if args.registration else None
-    if path is None and not args.external:  # external: the session refuses (prepare_session)
-        from hil.embedded import embedded_registration, registration_against_truth
-
-        path = embedded_registration(cabinet, profile=args.profile, max_age_s=max_age,
-                                     say=lambda s: print(s, flush=True))
-        print(registration_against_truth(cabinet, path, profile=args.profile), flush=True)
-    return {"registration": path, "registration_max_age_s": max_age,
+    return {"registration": Path(args.registration) if args.registration else None,
+            "registration_max_age_s": args.registration_max_age_days * 86400.0,
             "registration_check_m": args.registration_check_mm * 1e-3}
+
+
+def _cell_registration(args: argparse.Namespace, cabinet: CabinetConfig) -> Path:
+    """The embedded cell's registration from the cache, measured there first if it is not
+    (``hil run`` without --registration), and how far it is from the cell's truth."""
+    from hil.embedded import embedded_registration, registration_against_truth
+
+    path = embedded_registration(cabinet, profile=args.profile,
+                                 max_age_s=args.registration_max_age_days * 86400.0,
+                                 say=lambda s: print(s, flush=True))
+    print(registration_against_truth(cabinet, path, profile=args.profile), flush=True)
+    return path
 
 
 def _run_clock(args: argparse.Namespace) -> str:

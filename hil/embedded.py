@@ -330,10 +330,9 @@ def run_embedded(cabinet: CabinetConfig, options: SessionOptions | None = None, 
     """A whole session on the embedded rig of ``cabinet`` (tests, tools, the soak), with the
     cell's registration (:func:`embedded_registration`) unless ``options`` names one."""
     options = options or SessionOptions(load_experiment("experiment1"))
-    if options.registration is None:
-        options = replace(options, registration=embedded_registration(
-            cabinet, profile=profile, max_age_s=options.registration_max_age_s, say=say))
-    session = prepare_session(cabinet, options, say=say)
+    session = prepare_session(cabinet, options, say=say, registration=lambda: (
+        embedded_registration(cabinet, profile=profile,
+                              max_age_s=options.registration_max_age_s, say=say)))
     rig = EmbeddedRig.for_session(session, profile=profile, faults=faults, seed=seed,
                                   realtime=realtime)
     return run_session(session, rig)

@@ -171,8 +171,12 @@ def check_robot(cabinet: CabinetConfig, robot: RobotDescription) -> None:
 
 
 def prepare_session(cabinet: CabinetConfig, options: SessionOptions | None = None, *,
-                    say: Callable[[str], None] = print) -> PreparedSession:
-    """Check the session of ``options`` on ``cabinet``: ConfigError before anything starts."""
+                    say: Callable[[str], None] = print,
+                    registration: Callable[[], FilePath] | None = None) -> PreparedSession:
+    """Check the session of ``options`` on ``cabinet``: ConfigError before anything starts.
+    ``registration``: where the tracker's registration comes from when ``options`` names none
+    (an embedded cell's, which may have to be measured first): called last, once everything
+    else has passed."""
     options = options or SessionOptions(load_experiment("experiment1"))
     exp = options.experiment
     trials = exp.trials[:options.trials] if options.trials else exp.trials
@@ -198,9 +202,11 @@ def prepare_session(cabinet: CabinetConfig, options: SessionOptions | None = Non
     if options.live is not None and options.log is None:
         raise ConfigError("the live view is served by the session logger: it needs a log "
                           "(drop --no-log)")
-    registration, tracker_id = load_session_registration(options, robot, say)
+    if options.registration is None and registration is not None:
+        options = replace(options, registration=registration())
+    record, tracker_id = load_session_registration(options, robot, say)
     return PreparedSession(options, trials, robot, model, path, reference, ilc, tables,
-                           cabinet, say, registration, tracker_id)
+                           cabinet, say, record, tracker_id)
 
 
 def load_session_registration(options: SessionOptions, robot: RobotDescription,

@@ -73,6 +73,10 @@ def test_calibration_then_learning_lowers_the_true_error(learned: Learned) -> No
     assert second.max_mm < first.max_mm, text
     assert np.isfinite(first.max_mdeg) and first.position.size > 8000
     assert any(line.startswith("calibration at λ = 0") for line in learned.lines)
+    # the registration's quick check passed, well within its bound (1 mm)
+    assert res.registration_check is not None and res.registration_check < 0.8e-3
+    assert any(line.startswith("registration check at λ = 0: the tracker sees the TCP")
+               for line in learned.lines)
     assert "trial 1" in learned.lines[-1]
 
 

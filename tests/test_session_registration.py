@@ -102,8 +102,8 @@ def test_a_registration_of_another_tracker_stops_the_session_before_the_arm_move
 def test_a_tracker_moved_since_its_registration_stops_the_session_at_the_check(
         tmp_path: Path) -> None:
     """The cell's registration, then the tracker moved by 3 mm (the profile's [tracker]): the
-    quick check at the calibration pose sees it and stops before the first trial; the cell as
-    registered passes the check well within its bound."""
+    quick check at the calibration pose sees it and stops before the first trial. (The cell as
+    registered passes it: every other session, e.g. tests/test_session.py's.)"""
     cabinet = load_cabinet(builtin_cabinet())
     registration = registration_of(cabinet)
     x, y, z = CELL.position_m
@@ -120,10 +120,6 @@ def test_a_tracker_moved_since_its_registration_stops_the_session_at_the_check(
     assert result.stopped.startswith("registration check at λ = 0: the tracker sees the TCP ")
     assert "the tracker or the robot moved since" in result.stopped
     assert result.registration_check is not None and 2.5e-3 < result.registration_check < 3.5e-3
-    same = run_embedded(cabinet, _options(registration, trials=1), say=lambda _: None)
-    assert same.stopped is None and same.registration_check is not None
-    assert same.registration_check < 1e-3
-    assert same.trials and same.trials[0].complete
 
 
 def test_the_frame_maps_the_tracker_into_the_base_and_takes_the_offset_off(
