@@ -31,10 +31,19 @@ AT_START_RAD = 2e-3
 #: Peak speed of the quintic 10s³ − 15s⁴ + 6s⁵ over its mean speed.
 QUINTIC_PEAK = 1.875
 
-#: What the move is, before the arm's position is known (the confirmation, the session's output).
-BOUND = (f"a joint move at most {MOVE_RAD_S:g} rad/s per joint (quintic in time, at least "
-         f"{MIN_MOVE_S:g} s, {SETTLE_S:g} s hold before and after); none if every joint is "
-         f"within {AT_START_RAD * 1e3:g} mrad")
+
+
+def bound(settle_s: float = SETTLE_S) -> str:
+    """What the move is, before the arm's position is known (the confirmation, the session's
+    output), with holds of ``settle_s`` (s) before and after it."""
+    holds = f", {settle_s:g} s hold before and after" if settle_s > 0 else ""
+    return (f"a joint move at most {MOVE_RAD_S:g} rad/s per joint (quintic in time, at least "
+            f"{MIN_MOVE_S:g} s{holds}); none if every joint is within "
+            f"{AT_START_RAD * 1e3:g} mrad")
+
+
+#: The session's move (:func:`bound` with its holds).
+BOUND = bound()
 
 
 @dataclass(frozen=True)
@@ -67,13 +76,14 @@ class JointMove:
         accel = 60 * s * (1 - 3 * s + 2 * s * s) / duration**2
         return self.q0 + shape * delta, rate * delta, accel * delta
 
-    def describe(self, names: tuple[str, ...]) -> str:
-        """The move in words: its largest joint, peak speed and duration."""
+    def describe(self, names: tuple[str, ...], settle_s: float = SETTLE_S) -> str:
+        """The move in words: its largest joint, peak speed and duration (and the holds of
+        ``settle_s`` before and after it)."""
         delta = np.abs(self.q1 - self.q0)
         j = int(np.argmax(delta))
+        holds = f" with {settle_s:g} s hold before and after" if settle_s > 0 else ""
         return (f"{math.degrees(delta[j]):.2f}° on {names[j]} at most, peak "
-                f"{self.peak_rad_s:.3f} rad/s, {self.duration:.2f} s with {SETTLE_S:g} s hold "
-                "before and after")
+                f"{self.peak_rad_s:.3f} rad/s, {self.duration:.2f} s{holds}")
 
 
 def at_goal(q: np.ndarray, q_goal: np.ndarray) -> bool:
@@ -83,11 +93,12 @@ def at_goal(q: np.ndarray, q_goal: np.ndarray) -> bool:
 
 def move_to_start(cycle: ControlCycle, q_goal: np.ndarray, say: Callable[[str], None],
                   interrupt: Interrupt | None = None, *,
-                  goal: str = "the path's start") -> JointMove | None:
+                  goal: str = "the path's start", settle_s: float = SETTLE_S) -> JointMove | None:
     """Move the arm of ``cycle`` from where it is to ``q_goal`` (rad, ``(n,)``, the path's
     start, or the place ``goal`` names in the lines said), or say that it is there already
-    (None). A Ctrl-C (``interrupt``) during the move is a stop: SafetyStop, and the caller
-    quick-stops."""
+    (None). ``settle_s``: the holds before and after the move (s); 0 for a caller that waits
+    for rest itself. A Ctrl-C (``interrupt``) during the move is a stop: SafetyStop, and the
+    caller quick-stops."""
     master = cycle.master
     q0 = np.asarray(master.positions())
     names = tuple(a.name for a in master.axes)
@@ -97,9 +108,9 @@ def move_to_start(cycle: ControlCycle, q_goal: np.ndarray, say: Callable[[str], 
             f"{AT_START_RAD * 1e3:g} mrad; at most {worst * 1e3:.3f} mrad)")
         return None
     move = JointMove.between(q0, q_goal)
-    say(f"move to {goal}: {move.describe(names)}")
+    say(f"move to {goal}: {move.describe(names, settle_s)}")
     dt = master_dt(master)
-    n, settle = round(move.duration / dt), round(SETTLE_S / dt)
+    n, settle = round(move.duration / dt), round(settle_s / dt)
     for k in range(-settle, n + settle):
         if interrupt is not None and interrupt.count:
             raise SafetyStop(f"interrupted during the move to {goal}: quick stop")

@@ -31,7 +31,7 @@ from drivers.tracker.resampler import Resampler
 from hil.cycle import ControlCycle, Measured, master_dt
 from hil.interrupt import Interrupt
 from hil.model.description import RobotDescription, load_robot
-from hil.motion import BOUND, JointMove, move_to_start
+from hil.motion import JointMove, bound, move_to_start
 from hil.nominal import NominalModel
 from hil.recovery import Recoveries
 from hil.registration import (
@@ -110,7 +110,7 @@ class PreparedRegistration:
                       for a, b in zip(self.poses[:-1], self.poses[1:], strict=True))
         return ["drives in CST, the cascade closed in the controller",
                 f"{len(self.poses)} joint poses ({self.source}), one after another, each with "
-                f"{BOUND}; from the first pose on about {between:.0f} s of moves",
+                f"{bound(0.0)}; from the first pose on about {between:.0f} s of moves",
                 f"at each pose: held until every joint is slower than {o.rest_rad_s:g} rad/s "
                 f"for {o.rest_s:g} s (at most {o.rest_timeout_s:g} s), then the tracker's "
                 f"samples averaged for {o.average_s:g} s",
@@ -252,8 +252,10 @@ class _Measurement:
                     master.activate()
                     master.enable_all(each_cycle=lambda r: cycle.hold_enabled(r, x0))
                     for i, q in enumerate(p.poses):
+                        # no holds around the move: the arm is at rest before it (the
+                        # averaging) and the measurement waits for rest after it
                         move_to_start(cycle, q, self.say, interrupt,
-                                      goal=f"pose {i + 1} of {len(p.poses)}")
+                                      goal=f"pose {i + 1} of {len(p.poses)}", settle_s=0.0)
                         measured.append(self._measure(i, q))
             except SafetyStop:
                 Recoveries(cycle, 0, cycle.hold_enabled, self.say).quick_stop()
