@@ -3,8 +3,8 @@ same :class:`~hil.rig.Rig` interface as a real cabinet.
 
 This module and the command line are the composition root: the only places that import both
 the control code (``hil``) and the simulator (``sim_target``). The virtual cabinet sits on a
-fresh in-process ``virtual`` channel, served on the controller's thread whenever the master
-waits for a frame (``sim_target.served_bus``): one thread, deterministic, lock-step by default.
+in-process link of two buses (``sim_target.bus_pair``), served on the controller's thread
+whenever the master waits for a frame: one thread, deterministic, lock-step by default.
 The virtual tracker streams its datagrams over loopback UDP to the rig's own receiver; the
 plant's true TCP pose is the rig's ground truth; faults are injected through the rig's cycle
 hook and the cabinet's tap.
@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from drivers.cabinet import CabinetConfig
-from drivers.canopen.bus import open_bus
 from drivers.canopen.master import Master
 from drivers.errors import ConfigError
 from drivers.tracker.receiver import TrackerSource, UdpTrackerSource
@@ -44,11 +43,11 @@ from hil.tracker_register import (
     prepare_registration,
     run_registration,
 )
+from sim_target.bus_pair import BusPairEnd, bus_pair
 from sim_target.cabinet import PLANTS, VirtualCabinet, plant_kind, tracker_placement
 from sim_target.fault_spec import FaultSpec, parse_fault
 from sim_target.faults import FaultInjector, Injection
 from sim_target.profile import PlantProfile, load_profile, profile_path
-from sim_target.served_bus import ServedBus
 from sim_target.tracker import TrackerConfig, UdpSender, VirtualTracker
 
 #: Where the embedded tracker's receiver binds by default (loopback, any free port).
@@ -60,9 +59,16 @@ REGISTRATION_POSES, REGISTRATION_SEED = "compact", 1
 
 
 def embedded_channel(cabinet: CabinetConfig) -> CabinetConfig:
-    """The cabinet on a fresh in-process ``virtual`` channel (no other process can see it)."""
+    """The cabinet on a fresh in-process channel (``virtual``: no other process can see it),
+    whose link is :func:`embedded_link`'s."""
     bus = replace(cabinet.bus, interface="virtual", channel=f"hil-{uuid.uuid4().hex[:8]}")
     return replace(cabinet, bus=bus)
+
+
+def embedded_link(cabinet: CabinetConfig) -> tuple[BusPairEnd, BusPairEnd]:
+    """The in-process link of ``cabinet``'s embedded cabinet: (the master's end, the virtual
+    cabinet's end), named after its channel."""
+    return bus_pair(cabinet.bus.channel, fd=cabinet.bus.fd)
 
 
 def with_plant(cabinet: CabinetConfig, profile: str | None) -> CabinetConfig:
@@ -95,17 +101,18 @@ def robot_profile(cabinet: CabinetConfig, n_joints: int, what: str, why: str) ->
     return profile
 
 
-def embedded_master(cabinet: CabinetConfig, sim: VirtualCabinet, *, lockstep: bool) -> Master:
-    """The master of ``sim`` (a cabinet started with ``threaded=False`` on the channel of
-    ``cabinet``), on its own bus instance that serves the cabinet whenever it waits for a frame.
-    A peer served on this thread has answered before the master reads: the TPDOs of a cycle, an
-    SDO answer, the boot-ups after a reset are there, or they will not come. So the master
-    waits 0 s for them (its TPDO, SDO and boot-up timeouts; its timeout paths run as on a rig)
-    and never spends wall time on a frame that cannot come."""
+def embedded_master(cabinet: CabinetConfig, sim: VirtualCabinet, end: BusPairEnd, *,
+                    lockstep: bool) -> Master:
+    """The master of ``sim`` (a cabinet started with ``threaded=False`` on the other end of
+    ``end``'s link, :func:`embedded_link`), on ``end``, which serves the cabinet whenever the
+    master waits for a frame. A peer served on this thread has answered before the master
+    reads: the TPDOs of a cycle, an SDO answer, the boot-ups after a reset are there, or they
+    will not come. So the master waits 0 s for them (its TPDO, SDO and boot-up timeouts; its
+    timeout paths run as on a rig) and never spends wall time on a frame that cannot come."""
     cabinet = replace(cabinet, timeouts=replace(cabinet.timeouts, tpdo=0.0, sdo=0.0,
                                                 boot=0.0))
-    bus = ServedBus(open_bus(cabinet.bus), sim.serve_pending)
-    return Master(cabinet, bus, lockstep=lockstep, owns_bus=True)
+    end.serve_with(sim.serve_pending)
+    return Master(cabinet, end, lockstep=lockstep, owns_bus=True)
 
 
 def plan_faults(experiment: Experiment) -> tuple[FaultSpec, ...]:
@@ -141,7 +148,9 @@ class EmbeddedRig(Rig):
         self._source: UdpTrackerSource | None = None
         self._sender: UdpSender | None = None
         self._master: Master | None = None
-        self.sim = VirtualCabinet(self.cabinet, clock="sync", start_positions=start,
+        self._link = embedded_link(self.cabinet)
+        self.sim = VirtualCabinet(self.cabinet, self._link[1], clock="sync",
+                                  start_positions=start,
                                   tracker=VirtualTracker(tracker) if tracker else None,
                                   tracker_send=self._send_datagrams)
         self.injector: FaultInjector | None = None
@@ -150,6 +159,8 @@ class EmbeddedRig(Rig):
                 self.injector = FaultInjector(faults, self.sim, seed=seed)
             except ConfigError:
                 self.sim.shutdown()
+                for end in self._link:
+                    end.shutdown()
                 raise
             self.sim.tap = self.injector
             self.injector.listeners.append(self._injected)
@@ -189,7 +200,8 @@ class EmbeddedRig(Rig):
     # -- lifecycle ------------------------------------------------------------------------------
     def _open(self) -> None:
         self.sim.start(threaded=False)
-        master = self._master = embedded_master(self.cabinet, self.sim, lockstep=self._lockstep)
+        master = self._master = embedded_master(self.cabinet, self.sim, self._link[0],
+                                                lockstep=self._lockstep)
         config = self._tracker_config
         if config is not None and self._send_to is None:
             # the receiver takes this tracker's datagrams only: its sender id, from its socket;
@@ -207,6 +219,8 @@ class EmbeddedRig(Rig):
         if self._master is not None:
             self._master.shutdown()
         self.sim.shutdown()
+        for end in self._link:  # the master has shut its own down, if it was made
+            end.shutdown()
         for closable in (self._sender, self._source):
             if closable is not None:
                 closable.close()

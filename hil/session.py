@@ -19,6 +19,7 @@ import numpy as np
 from drivers.canopen.master import CycleReport
 from drivers.tracker.resampler import Resampler
 from hil.calibration import CalibrationResult, calibrate
+from hil.collector import Collector, managed_collector
 from hil.cycle import ControlCycle, Measured, master_dt
 from hil.cycle_record import Phase
 from hil.interrupt import Interrupt
@@ -59,6 +60,8 @@ class SessionResult:
     halted_s: float | None = None  #: when every drive had come to rest after that (s)
     #: the quick check: how far (m) the tracker saw the TCP from where the registration puts it
     registration_check: float | None = None
+    #: the garbage collections that ran from the drives' start on (``hil/collector.py``)
+    collector: Collector | None = None
 
 
 def run_session(session: PreparedSession, rig: Rig) -> SessionResult:
@@ -143,30 +146,16 @@ class _Session:
         try:
             with interrupt.installed():
                 master.configure()
-                master.activate()
-                master.enable_all(each_cycle=self._enabling)
-                check_tracker_id(self.session, self.cycle.senders)
-                self.say(f"session {s.options.experiment.name}: {len(s.trials)} trials on path "
-                         f"{s.path.name!r} ({s.reference.intervals} intervals), drives enabled "
-                         f"in {master.axes[0].mode.name} (cascade closed in the "
-                         f"{s.options.placement})")
-                move_to_start(self.cycle, self._start(), self.say, interrupt)
-                self._check_registration()
-                self._calibrate()
-                first = 0
-                while True:
-                    trials = TrialSequencer(self.cycle, s, first, self.offsets, result.trials)
-                    try:
-                        trials.run(interrupt, started)
-                        break
-                    except SafetyStop as exc:
-                        # the trial under way ends here: its figures so far, incomplete
-                        result.trials.append(trials.cut_short())
-                        first = trials.trial + 1
-                        self.recoveries.recover_or_raise(exc, interrupt, first < len(s.trials),
-                                                         self._start)
-                    finally:
-                        result.interrupted |= trials.interrupted
+                # frozen before anything is cyclic: the one full collection takes ~0.1 s
+                with managed_collector() as result.collector:
+                    master.activate()
+                    master.enable_all(each_cycle=self._enabling)
+                    check_tracker_id(self.session, self.cycle.senders)
+                    self.say(f"session {s.options.experiment.name}: {len(s.trials)} trials on "
+                             f"path {s.path.name!r} ({s.reference.intervals} intervals), drives "
+                             f"enabled in {master.axes[0].mode.name} (cascade closed in the "
+                             f"{s.options.placement})")
+                    self._move(interrupt, started)
         except RecoveryRefused as exc:  # its quick stop is done, and was not confirmed
             result.stopped, result.stopped_s = str(exc), exc.stopped_s
         except SafetyStop as exc:
@@ -186,6 +175,30 @@ class _Session:
             master.shutdown()
             result.wall_s = time.perf_counter() - started
         return result
+
+    def _move(self, interrupt: Interrupt, started: float) -> None:
+        """Everything after the bring-up: to the start, the check, the calibration, the trials
+        and the recoveries between them."""
+        s, result = self.session, self.result
+        collector = result.collector
+        move_to_start(self.cycle, self._start(), self.say, interrupt)
+        self._check_registration()
+        self._calibrate()
+        first = 0
+        while True:
+            trials = TrialSequencer(self.cycle, s, first, self.offsets, result.trials,
+                                    collector)
+            try:
+                trials.run(interrupt, started)
+                break
+            except SafetyStop as exc:
+                # the trial under way ends here: its figures so far, incomplete
+                result.trials.append(trials.cut_short())
+                first = trials.trial + 1
+                self.recoveries.recover_or_raise(exc, interrupt, first < len(s.trials),
+                                                 self._start)
+            finally:
+                result.interrupted |= trials.interrupted
 
     def _start(self) -> np.ndarray:
         """Where the arm moves to before the calibration and after a recovery: the path's start

@@ -28,6 +28,7 @@ from drivers.errors import ConfigError
 from drivers.tomlfile import numbers, only_keys, read_toml
 from drivers.tracker.codec import Sample, Status
 from drivers.tracker.resampler import Resampler
+from hil.collector import managed_collector
 from hil.cycle import ControlCycle, Measured, master_dt
 from hil.interrupt import Interrupt
 from hil.model.description import RobotDescription, load_robot
@@ -249,14 +250,16 @@ class _Measurement:
             try:
                 with interrupt.installed():
                     master.configure()
-                    master.activate()
-                    master.enable_all(each_cycle=lambda r: cycle.hold_enabled(r, x0))
-                    for i, q in enumerate(p.poses):
-                        # no holds around the move: the arm is at rest before it (the
-                        # averaging) and the measurement waits for rest after it
-                        move_to_start(cycle, q, self.say, interrupt,
-                                      goal=f"pose {i + 1} of {len(p.poses)}", settle_s=0.0)
-                        measured.append(self._measure(i, q))
+                    with managed_collector() as collector:  # hil/collector.py
+                        master.activate()
+                        master.enable_all(each_cycle=lambda r: cycle.hold_enabled(r, x0))
+                        for i, q in enumerate(p.poses):
+                            # no holds around the move: the arm is at rest before it (the
+                            # averaging) and the measurement waits for rest after it
+                            move_to_start(cycle, q, self.say, interrupt,
+                                          goal=f"pose {i + 1} of {len(p.poses)}", settle_s=0.0)
+                            measured.append(self._measure(i, q))
+                            collector.between_trials()
             except SafetyStop:
                 Recoveries(cycle, 0, cycle.hold_enabled, self.say).quick_stop()
                 raise

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.tracker.resampler import EstimateStatus
+from hil.collector import Collector
 from hil.cycle import ControlCycle, Measured, master_dt
 from hil.interrupt import Interrupt
 from hil.joint_error import joint_error
@@ -74,11 +75,14 @@ class TrialTrace:
 class TrialSequencer:
     """Runs the trials of ``session`` from index ``first`` on (after a recovery: from rest at
     the path's start) on ``cycle``, with the calibration ``offsets`` (rad) added to the joint
-    reference; appends each trial's figures to ``results``."""
+    reference; appends each trial's figures to ``results``; ``collector``: the session's
+    garbage collector, collected at each trial's end."""
 
     def __init__(self, cycle: ControlCycle, session: PreparedSession, first: int,
-                 offsets: np.ndarray, results: list[TrialResult]) -> None:
+                 offsets: np.ndarray, results: list[TrialResult],
+                 collector: Collector | None = None) -> None:
         self.cycle, self.first, self.offsets, self.results = cycle, first, offsets, results
+        self.collector = collector  #: collects what the trial left, at its end
         self.trials, self.reference, self.path = session.trials, session.reference, session.path
         self.ilc, self.tables, self.say = session.ilc, session.tables, session.say
         self.trial = first  #: the trial under way
@@ -115,6 +119,8 @@ class TrialSequencer:
                 self.tables.save(trials[trial])
                 if sample.done:
                     return
+                if self.collector is not None:
+                    self.collector.between_trials()
                 self.trial, self.trace = first + sample.trial, TrialTrace()
                 ilc.learning = trials[self.trial].learning
             trial = self.trial

@@ -209,8 +209,8 @@ class VirtualCabinet:
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self, *, threaded: bool = True) -> VirtualCabinet:
         """Power on every drive (boot-up frames) and start serving the bus: on a thread of its
-        own, or (``threaded=False``) whenever :meth:`serve_pending` is called — by a
-        ``sim_target.served_bus.ServedBus`` on the controller's thread, for instance."""
+        own, or (``threaded=False``) whenever :meth:`serve_pending` is called — by the served
+        end of a ``sim_target.bus_pair`` link on the controller's thread, for instance."""
         if self._thread is not None or self._powered:
             return self
         self._powered = True

@@ -78,6 +78,8 @@ def test_calibration_then_learning_lowers_the_true_error(learned: Learned) -> No
     assert any(line.startswith("registration check at λ = 0: the tracker sees the TCP")
                for line in learned.lines)
     assert "trial 1" in learned.lines[-1]
+    # the garbage collector never scanned the whole heap once the drives were started
+    assert res.collector is not None and res.collector.count[2] == 0
 
 
 def test_the_session_log_holds_every_cycle_trial_and_table(learned: Learned) -> None:

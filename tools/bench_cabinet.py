@@ -12,8 +12,8 @@ The embedded cabinet of a session: ``hil/cabinets/sim.toml`` as ``hil run`` uses
 ``controller``: every axis in CST, one shared CAN FD RPDO with the six controlwords and target
 torques, one TPDO per axis), the MuJoCo plant ``paper``, and the virtual tracker configured as
 the session configures it (one sample per datagram, no clock offset or drift), on a fresh
-in-process channel (``hil.embedded.embedded_channel``). The cabinet is served lock-step on the
-master's thread (``VirtualCabinet(..., clock="sync").start(threaded=False)`` and
+in-process link (``hil.embedded.embedded_channel``, ``embedded_link``). The cabinet is served
+lock-step on the master's thread (``VirtualCabinet(..., clock="sync").start(threaded=False)`` and
 ``hil.embedded.embedded_master``): a real ``drivers.canopen.master.Master`` resets, identifies and
 commissions the drives over NMT and SDO and brings them to OPERATION ENABLED over PDOs. Then
 every cycle the master sends a moving torque command: gravity compensation from the nominal
@@ -69,7 +69,7 @@ from drivers.canopen.cia402 import Mode
 from drivers.canopen.master import Master
 from drivers.canopen.objects import CONTROLWORD, TARGET_TORQUE
 from hil.cli import builtin_cabinet
-from hil.embedded import embedded_channel, embedded_master
+from hil.embedded import embedded_channel, embedded_link, embedded_master
 from hil.model.description import load_robot
 from hil.nominal import NominalModel
 from sim_target.cabinet import VirtualCabinet
@@ -121,13 +121,14 @@ class Bench:
         self.datagrams = 0
         tracker = VirtualTracker(TrackerConfig(samples_per_datagram=1, clock_offset_s=0.0,
                                                clock_drift=0.0, seed=0))
-        self.sim = VirtualCabinet(cabinet, clock="sync", tracker=tracker,
+        master_end, cabinet_end = embedded_link(cabinet)
+        self.sim = VirtualCabinet(cabinet, cabinet_end, clock="sync", tracker=tracker,
                                   tracker_send=self._sink).start(threaded=False)
         self.timers = {name: Timer() for name in FIGURES}
         # wrapped for good, before the master's bus takes it: every frame served, per cycle
         self.sim.serve_pending = self.timers["serve"].wrap(  # type: ignore[method-assign]
             self.sim.serve_pending)
-        self.master: Master = embedded_master(cabinet, self.sim, lockstep=True)
+        self.master: Master = embedded_master(cabinet, self.sim, master_end, lockstep=True)
         self.master.configure()
         self.master.activate()
         self.nominal = NominalModel(load_robot())
@@ -209,6 +210,7 @@ class Bench:
     def close(self) -> None:
         self.master.shutdown()
         self.sim.shutdown()
+        self.sim.bus.shutdown()
 
 
 def measure(cycles: int, warmup: int, block: int) -> dict[str, Any]:

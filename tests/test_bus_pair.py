@@ -1,4 +1,5 @@
-"""The embedded cabinet served on the controller's thread (sim_target/served_bus.py)."""
+"""The embedded cabinet's in-process link, served on the controller's thread
+(sim_target/bus_pair.py)."""
 
 from __future__ import annotations
 
@@ -11,23 +12,29 @@ import can
 import pytest
 
 from drivers.cabinet import CabinetConfig
-from drivers.canopen.bus import open_bus
 from drivers.canopen.datatypes import DataType
 from drivers.canopen.master import Master
 from drivers.canopen.objects import POSITION_ACTUAL
 from drivers.canopen.sdo import SdoClient
 from drivers.errors import HilError
+from sim_target.bus_pair import BusPairEnd, bus_pair
 from sim_target.cabinet import VirtualCabinet
-from sim_target.served_bus import ServedBus
 from tests.conftest import make_cabinet, unique_channel
 
 
-def _master(cabinet: CabinetConfig, sim: VirtualCabinet) -> Master:
-    """The embedded cabinet's master: its TPDO timeout 0 s, since the cabinet served on its
-    thread has answered before it reads."""
+def _cabinet(cabinet: CabinetConfig) -> tuple[VirtualCabinet, BusPairEnd]:
+    """A virtual cabinet on one end of a new link, started to be served on the caller's
+    thread, and the link's other end."""
+    master_end, end = bus_pair(cabinet.bus.channel)
+    return VirtualCabinet(cabinet, end, clock="sync").start(threaded=False), master_end
+
+
+def _master(cabinet: CabinetConfig, sim: VirtualCabinet, end: BusPairEnd) -> Master:
+    """The embedded cabinet's master on ``end``: its TPDO timeout 0 s, since the cabinet served
+    on its thread has answered before it reads."""
     cabinet = replace(cabinet, timeouts=replace(cabinet.timeouts, tpdo=0.0))
-    bus = ServedBus(open_bus(cabinet.bus), sim.serve_pending)
-    return Master(cabinet, bus, lockstep=True, owns_bus=True)
+    end.serve_with(sim.serve_pending)
+    return Master(cabinet, end, lockstep=True, owns_bus=True)
 
 
 def _frame(can_id: int) -> can.Message:
@@ -39,20 +46,18 @@ Pair = tuple[can.BusABC, can.BusABC, list[int]]
 
 @pytest.fixture
 def pair() -> Iterator[Pair]:
-    """A served bus, its peer on the same channel, and the times it was served."""
-    channel = unique_channel()
-    peer = can.Bus(interface="virtual", channel=channel)
+    """A served end, its peer, and the times it was served."""
+    bus, peer = bus_pair(unique_channel())
     served: list[int] = []
-    bus = ServedBus(can.Bus(interface="virtual", channel=channel), lambda: served.append(1))
+    bus.serve_with(lambda: served.append(1))
     yield bus, peer, served
     bus.shutdown()
     peer.shutdown()
 
 
 def test_python_can_owns_recv() -> None:
-    assert type(ServedBus(can.Bus(interface="virtual", channel=unique_channel()),
-                          lambda: None)).recv is can.BusABC.recv
-    assert "_recv_internal" in vars(ServedBus)
+    assert BusPairEnd.recv is can.BusABC.recv
+    assert "_recv_internal" in vars(BusPairEnd)
 
 
 def test_a_queued_frame_is_read_without_serving(pair: Pair) -> None:
@@ -65,15 +70,14 @@ def test_a_queued_frame_is_read_without_serving(pair: Pair) -> None:
 
 def test_serving_happens_inside_a_wait() -> None:
     """The peer is served when the read finds nothing queued, and what it sends is read."""
-    channel = unique_channel()
-    peer = can.Bus(interface="virtual", channel=channel)
+    bus, peer = bus_pair(unique_channel())
     served: list[int] = []
 
     def serve() -> None:
         served.append(1)
         peer.send(_frame(0x180 + len(served)))
 
-    bus = ServedBus(can.Bus(interface="virtual", channel=channel), serve)
+    bus.serve_with(serve)
     try:
         msg = bus.recv(60.0)  # answered by the serving: no wait
         assert msg is not None and msg.arbitration_id == 0x181 and served == [1]
@@ -89,7 +93,7 @@ def test_a_frame_that_comes_during_the_wait_is_read(pair: Pair) -> None:
     later = threading.Timer(0.05, lambda: peer.send(_frame(0x181)))
     later.start()
     try:
-        msg = bus.recv(60.0)  # an honest wait on the wrapped bus
+        msg = bus.recv(60.0)  # an honest wait, woken by the send
     finally:
         later.join()
     assert msg is not None and msg.arbitration_id == 0x181
@@ -119,8 +123,8 @@ def test_filters_still_apply(pair: Pair) -> None:
 def test_a_master_runs_the_cabinet_on_its_own_thread() -> None:
     cabinet = make_cabinet(2)
     threads = threading.active_count()
-    sim = VirtualCabinet(cabinet, clock="sync").start(threaded=False)
-    master = _master(cabinet, sim)
+    sim, end = _cabinet(cabinet)
+    master = _master(cabinet, sim, end)
     try:
         master.configure()
         master.activate()
@@ -137,16 +141,16 @@ def test_a_master_runs_the_cabinet_on_its_own_thread() -> None:
     finally:
         master.shutdown()
         sim.shutdown()
+        sim.bus.shutdown()
     assert sim.error is None
 
 
 def test_no_answer_still_times_out() -> None:
-    """A node that is not there: the SDO wait ends on its timeout, the wrapped bus's."""
+    """A node that is not there: the SDO wait ends on its timeout."""
     cabinet = make_cabinet(2)
-    sim = VirtualCabinet(cabinet, clock="sync").start(threaded=False)
+    sim, bus = _cabinet(cabinet)
     served: list[int] = []
-    bus = ServedBus(can.Bus(interface="virtual", channel=cabinet.bus.channel),
-                    lambda: served.append(1) or sim.serve_pending())
+    bus.serve_with(lambda: served.append(1) or sim.serve_pending())
     master = Master(cabinet, bus, owns_bus=True)
     try:
         master.configure()
@@ -158,11 +162,12 @@ def test_no_answer_still_times_out() -> None:
     finally:
         master.shutdown()
         sim.shutdown()
+        sim.bus.shutdown()
 
 
 def test_an_error_in_the_served_cabinet_is_kept_not_raised() -> None:
     cabinet = make_cabinet(2)
-    sim = VirtualCabinet(cabinet, clock="sync").start(threaded=False)
+    sim, end = _cabinet(cabinet)
 
     def broken(_: VirtualCabinet) -> None:
         raise RuntimeError("injected")
@@ -172,3 +177,67 @@ def test_an_error_in_the_served_cabinet_is_kept_not_raised() -> None:
     assert isinstance(sim.error, RuntimeError)
     sim.serve_pending()  # and serves nothing more
     sim.shutdown()
+    sim.bus.shutdown()
+    end.shutdown()
+
+
+def _fields(msg: can.Message) -> tuple[object, ...]:
+    return (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
+            msg.dlc, bytes(msg.data), msg.is_fd, msg.is_rx, msg.bitrate_switch,
+            msg.error_state_indicator, type(msg.data))
+
+
+FRAMES = [
+    can.Message(arbitration_id=0x080, data=b"", is_extended_id=False),  # SYNC
+    can.Message(arbitration_id=0x201, data=bytes(range(8)), is_extended_id=False),
+    can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True),
+    can.Message(arbitration_id=0x601, is_remote_frame=True, dlc=8, is_extended_id=False),
+    can.Message(arbitration_id=0x181, data=bytes(range(12)), is_fd=True, bitrate_switch=True,
+                error_state_indicator=True, is_extended_id=False),
+]
+
+
+def test_the_link_delivers_what_the_virtual_bus_delivers_in_order() -> None:
+    channel = unique_channel()
+    tx, rx = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual",
+                                                                   channel=channel)
+    a, b = bus_pair(channel)
+    try:
+        for msg in FRAMES:
+            tx.send(msg)
+            a.send(msg)
+        virtual = [rx.recv(0.0) for _ in FRAMES]
+        linked = [b.recv(0.0) for _ in FRAMES]
+        assert b.recv(0.0) is None and a.recv(0.0) is None  # nothing comes back to the sender
+        assert [_fields(m) for m in linked] == [_fields(m) for m in virtual if m is not None]
+        assert all(m is not None and m.channel == channel for m in linked)
+    finally:
+        for bus in (tx, rx, a, b):
+            bus.shutdown()
+
+
+def test_a_sender_that_reuses_its_message_does_not_change_what_was_sent() -> None:
+    a, b = bus_pair(unique_channel())
+    msg = can.Message(arbitration_id=0x201, data=b"\x01\x02", is_extended_id=False)
+    a.send(msg)
+    msg.data = bytearray(b"\x09\x09")  # the master replaces a PDO's data every cycle
+    a.send(msg)
+    first, second = b.recv(0.0), b.recv(0.0)
+    assert first is not None and second is not None and first is not msg
+    assert bytes(first.data) == b"\x01\x02" and bytes(second.data) == b"\x09\x09"
+    first.data[0] = 0x55  # nor does a receiver that changes its copy
+    assert bytes(msg.data) == b"\x09\x09"
+    a.shutdown()
+    b.shutdown()
+
+
+def test_a_closed_end_refuses_and_a_closed_peer_receives_nothing() -> None:
+    a, b = bus_pair(unique_channel(), fd=True)
+    assert a.protocol is can.CanProtocol.CAN_FD
+    b.shutdown()
+    a.send(_frame(0x181))  # to nobody: dropped, as on a channel nobody listens to
+    a.shutdown()
+    with pytest.raises(can.CanOperationError):
+        a.send(_frame(0x181))
+    with pytest.raises(can.CanOperationError):
+        a.recv(0.0)
