@@ -185,7 +185,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil.experiment import load_experiment
     from hil.metrics import SOURCE_TEXT, Source, format_table
     from hil.rig import ExternalRig, Rig
-    from hil.session import run_session
+    from hil.session import run_session, timing_line
     from hil.session_setup import SessionOptions, prepare_session
 
     experiment = load_experiment(args.plan)  # refused here, before anything starts
@@ -240,6 +240,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"{result.cycles} cycles in {result.wall_s:.1f} s wall "
           f"({result.cycles * cabinet.bus.cycle_time / max(result.wall_s, 1e-9):.2f} "
           f"simulated s per wall s)" + (f", {result.overruns} overruns" if realtime else ""))
+    if result.timing is not None:
+        print(timing_line(result))
     if result.log is not None:
         cycles = result.log.messages.get("/hil/cycle", 0)
         print(f"session log: {result.log.path} ({cycles} cycle records; dropped: "

@@ -62,6 +62,26 @@ class SessionResult:
     registration_check: float | None = None
     #: the garbage collections that ran from the drives' start on (``hil/collector.py``)
     collector: Collector | None = None
+    #: a session paced on the wall clock: its cycles' work and wake-up lateness (µs,
+    #: ``drivers.canopen.pacing.CycleTiming.summary``); None in lock-step
+    timing: dict[str, float] | None = None
+    late_tpdos: int = 0  #: TPDOs that came after their cycle's collect
+    missing_tpdos: int = 0  #: TPDOs of a cycle that never came in it
+    cpu_s: float = 0.0  #: the process's CPU time (s, every thread) over the session
+
+
+def timing_line(result: SessionResult) -> str:
+    """The cycle timing of a session paced on the wall clock, in one line."""
+    t = result.timing
+    assert t is not None, "a lock-step session has no cycle timing"
+    cycles = max(int(t["cycles"]), 1)
+    return (f"cycle timing: work median {t['work_median_us']:.0f} µs, p99 "
+            f"{t['work_p99_us']:.0f} µs, max {t['work_max_us']:.0f} µs; wake-up late median "
+            f"{t['late_median_us']:.0f} µs, p99 {t['late_p99_us']:.0f} µs, max "
+            f"{t['late_max_us']:.0f} µs; {result.overruns} overruns "
+            f"({100 * result.overruns / cycles:.2f} % of {cycles} cycles); TPDOs late "
+            f"{result.late_tpdos}, missing {result.missing_tpdos}; CPU {result.cpu_s:.1f} s of "
+            f"{result.wall_s:.1f} s wall ({100 * result.cpu_s / max(result.wall_s, 1e-9):.0f} %)")
 
 
 def run_session(session: PreparedSession, rig: Rig) -> SessionResult:
@@ -141,7 +161,7 @@ class _Session:
 
     def run(self) -> SessionResult:
         s, master, result = self.session, self.rig.master, self.result
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), time.process_time()
         interrupt = Interrupt()
         try:
             with interrupt.installed():
@@ -172,8 +192,14 @@ class _Session:
                 **{f"kf_{k}": v for k, v in vars(counters).items()}}
             result.cycles = master.clock.cycle
             result.overruns = master.clock.overruns
+            timing = getattr(master.clock, "timing", None)
+            result.timing = timing.summary() if timing is not None else None
+            if master.exchange is not None:
+                result.late_tpdos = master.exchange.late_total
+                result.missing_tpdos = master.exchange.missing_total
             master.shutdown()
             result.wall_s = time.perf_counter() - started
+            result.cpu_s = time.process_time() - cpu
         return result
 
     def _move(self, interrupt: Interrupt, started: float) -> None:

@@ -2,12 +2,62 @@
 
 Both give the master's time in integer nanoseconds. The paced clock waits for absolute deadlines
 ``t0 + k * period`` (no drift accumulates) and counts overruns: a cycle whose work ended after its
-deadline. Lock-step time is ``k * period`` and never waits.
+deadline. It also keeps the distribution of every cycle's work (from its wake-up to the next
+wait) and of its wake-up lateness (:class:`CycleTiming`). Lock-step time is ``k * period`` and
+never waits.
 """
 
 from __future__ import annotations
 
 import time
+
+import numpy as np
+
+#: The histograms' bin (ns) and range: 1 µs bins to 50 ms, the rest in the last bin.
+BIN_NS, BINS = 1_000, 50_000
+
+
+class CycleTiming:
+    """Histograms of the cycles' work and wake-up lateness, 1 µs bins (no allocation per
+    cycle). Work: from a cycle's wake-up to its next wait (what the controller spent). Late:
+    from a deadline to the wake-up after it (the OS's share)."""
+
+    def __init__(self) -> None:
+        self.work = np.zeros(BINS, dtype=np.int64)
+        self.late = np.zeros(BINS, dtype=np.int64)
+        self.cycles = 0
+        self.max_work_ns = 0
+        self.max_late_ns = 0
+
+    def add(self, work_ns: int, late_ns: int) -> None:
+        """One cycle's work and the lateness of the wake-up before it (ns)."""
+        self.work[min(work_ns // BIN_NS, BINS - 1)] += 1
+        self.late[min(max(late_ns, 0) // BIN_NS, BINS - 1)] += 1
+        self.cycles += 1
+        if work_ns > self.max_work_ns:
+            self.max_work_ns = work_ns
+        if late_ns > self.max_late_ns:
+            self.max_late_ns = late_ns
+
+    @staticmethod
+    def quantile_us(histogram: np.ndarray, q: float) -> float:
+        """The ``q`` quantile (0..1) of a histogram, as the upper edge of its bin (µs); NaN
+        when it is empty."""
+        total = int(histogram.sum())
+        if total == 0:
+            return float("nan")
+        k = int(np.searchsorted(np.cumsum(histogram), q * total, side="left"))
+        return (k + 1) * BIN_NS / 1e3
+
+    def summary(self) -> dict[str, float]:
+        """Median, p99, p99.9 and max of the work and the lateness (µs), and the cycles."""
+        out: dict[str, float] = {"cycles": float(self.cycles)}
+        for name, histogram, largest in (("work", self.work, self.max_work_ns),
+                                         ("late", self.late, self.max_late_ns)):
+            for label, q in (("median", 0.5), ("p99", 0.99), ("p999", 0.999)):
+                out[f"{name}_{label}_us"] = self.quantile_us(histogram, q)
+            out[f"{name}_max_us"] = largest / 1e3
+        return out
 
 
 class LockstepClock:
@@ -37,6 +87,9 @@ class PacedClock:
         self.cycle = 0
         self.overruns = 0
         self._t0 = time.monotonic_ns()
+        self.timing = CycleTiming()
+        self._woke = self._t0  # when the cycle under way began
+        self._late = 0  # how late that wake-up was (ns)
 
     def now_ns(self) -> int:
         return time.monotonic_ns() - self._t0
@@ -46,13 +99,17 @@ class PacedClock:
         self.cycle += 1
         deadline = self._t0 + self.cycle * self.period_ns
         now = time.monotonic_ns()
+        self.timing.add(now - self._woke, self._late)
         if now > deadline:
             self.overruns += 1
             missed = (now - deadline) // self.period_ns
             self.cycle += missed  # skip the cycles that are gone; keep the phase
+            # the next cycle starts at once: late by what is left of the one it stands for
+            self._woke, self._late = now, now - (self._t0 + self.cycle * self.period_ns)
             return
         remaining = deadline - now
         if remaining > 200_000:
             time.sleep((remaining - 150_000) / 1e9)
-        while time.monotonic_ns() < deadline:
+        while (woke := time.monotonic_ns()) < deadline:
             pass
+        self._woke, self._late = woke, woke - deadline
