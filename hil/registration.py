@@ -12,8 +12,8 @@ With the model's TCP at (p, Q)(θ_i) in the base frame, the tracker sees
 with (R, t) the tracker ← base transform and o the reflector's offset from the model's TCP, in
 the TCP frame's axes. ``register`` solves for (R, t, o, c) by least squares, with the residual
 per pose, the parameters' covariance and the refusals of a set that cannot give a trustworthy
-answer; ``to_base`` and ``tcp_from_reflector`` apply it to tracker samples; the file is
-``hil.registration_file``. Units: m, rad; poses (n, n_joints) rad, points (..., 3) m.
+answer; ``hil.tracker_frame`` applies it on the cycle; the file is ``hil.registration_file``.
+Units: m, rad; poses (n, n_joints) rad, points (..., 3) m.
 
 Design notes: docs/tracker-registration.md.
 """
@@ -356,18 +356,3 @@ def register(model: NominalModel, poses: np.ndarray, measurements: Sequence[Any]
                                 f"{max_residual * 1e6:.1f} µm (RMS over the set "
                                 f"{reg.rms * 1e6:.1f} µm)", pose=worst)
     return reg
-
-
-# -- applying it ------------------------------------------------------------------------------
-
-def to_base(reg: Registration, points: np.ndarray) -> np.ndarray:
-    """Tracker-frame points (..., 3) m → base frame (..., 3) m: x = Rᵀ·(m − t)."""
-    return (np.asarray(points, dtype=float) - reg.translation) @ reg.rotation
-
-
-def tcp_from_reflector(reg: Registration, reflector: np.ndarray,
-                       tcp_rotation: np.ndarray) -> np.ndarray:
-    """The model's TCP (..., 3) m from the reflector (..., 3) m, both in the base frame, given
-    the TCP orientation (..., 3, 3) (e.g. from the nominal kinematics): x − Q·o."""
-    return np.asarray(reflector, dtype=float) - np.einsum("...ij,j->...i", tcp_rotation,
-                                                          reg.offset)

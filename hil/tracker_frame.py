@@ -4,8 +4,7 @@ the reflector, and where the registration expects the TCP at rest (the quick che
 The resampler filters the tracker's stream in the tracker's own frame (where its σ per axis
 holds); once per cycle :meth:`TrackerFrame.tcp` maps the estimated reflector into the robot's
 base, x = Rᵀ(m − t), and takes the reflector's offset off with the TCP's orientation at the
-encoders, x_tcp = x − Q(q)·o (:meth:`TrackerFrame.estimate` maps a whole estimate, its
-covariance Rᵀ·C·R too, off the cycle). A rig's ground truth (the TCP as a perfect tracker
+encoders, x_tcp = x − Q(q)·o. A rig's ground truth (the TCP as a perfect tracker
 standing where the tracker stands sees it) goes through the same map (:meth:`TrackerFrame.pose`).
 Units: m, rad. Design notes: docs/tracker-registration.md.
 """
@@ -14,7 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.tracker.resampler import Estimate
 from hil.cycle_record import TcpPose
 from hil.nominal import NominalModel
 from hil.registration import Registration, sag
@@ -42,15 +40,6 @@ class TrackerFrame:
         if self._offset:
             x -= self.model.tcp_rotation(q) @ self._o
         return np.asarray(x)
-
-    def estimate(self, e: Estimate, q: np.ndarray) -> Estimate:
-        """The estimate ``e`` of the reflector (tracker frame) as one of the TCP in the base
-        frame, its covariance rotated with it, at encoder angles ``q`` (rad); an invalid one
-        unchanged."""
-        if not e.valid:
-            return e
-        return Estimate(self.tcp(e.position, q), self._rt @ e.covariance @ self._rt.T, e.valid,
-                        e.age_s, e.status)
 
     def pose(self, pose: TcpPose) -> TcpPose:
         """A TCP pose in the tracker frame as one in the base frame."""

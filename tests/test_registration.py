@@ -24,8 +24,6 @@ from hil.registration import (
     predict,
     register,
     sag,
-    tcp_from_reflector,
-    to_base,
 )
 from hil.registration_file import (
     RegistrationFile,
@@ -150,23 +148,6 @@ def test_the_uncertainty_matches_the_actual_error(model: NominalModel) -> None:
         assert np.all(np.abs(e) < 4 * np.sqrt(np.diag(reg.covariance)))
     assert 0.5 < np.mean(chi2) < 1.6, chi2
     assert 0.8 * NOISE < np.mean(noise) < 1.2 * NOISE, noise
-
-
-def test_applying_it_gives_the_tcp(model: NominalModel) -> None:
-    """Tracker points → base frame → TCP, vectorised over leading axes (exact without noise)."""
-    r, t, o, _ = truth(np.random.default_rng(3))
-    poses = default_poses()
-    m = measure(model, poses, (r, t, o, 0.0))
-    reg = register(model, poses, m)
-    frames = [model.fk(q) for q in poses]
-    tcp = np.array([f[0] for f in frames])
-    rot = np.array([f[1] for f in frames])
-    reflector = to_base(reg, np.stack([m, m]))                  # (2, n, 3)
-    assert reflector.shape == (2, len(poses), 3)
-    assert np.abs(reflector[1] - (tcp + rot @ o)).max() < 1e-12
-    got = tcp_from_reflector(reg, reflector, np.stack([rot, rot]))
-    assert got.shape == (2, len(poses), 3) and np.abs(got - tcp).max() < 1e-12
-    assert np.abs(tcp_from_reflector(reg, reflector[0, 0], rot[0]) - tcp[0]).max() < 1e-12
 
 
 # -- refusals -------------------------------------------------------------------------------

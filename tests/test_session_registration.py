@@ -4,7 +4,6 @@ moves, or stops it at rest before the first trial."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import pytest
 from drivers.cabinet_file import load_cabinet
 from drivers.errors import ConfigError
 from hil.cli import EXIT_CONFIG, builtin_cabinet, main
+from hil.cycle_record import TcpPose
 from hil.embedded import run_embedded
 from hil.experiment import parse_experiment
 from hil.model.description import load_robot
@@ -124,11 +124,9 @@ def test_a_tracker_moved_since_its_registration_stops_the_session_at_the_check(
 
 def test_the_frame_maps_the_tracker_into_the_base_and_takes_the_offset_off(
         tmp_path: Path) -> None:
-    """The registration's frame: a tracker point back into the base (x = Rᵀ(m − t)), the
-    covariance rotated with it, and the TCP from the reflector with the encoders' orientation;
-    the expected TCP at rest is the nominal kinematics at the sagged link angles."""
-    from drivers.tracker.resampler import Estimate, EstimateStatus
-
+    """The registration's frame: a tracker point back into the base (x = Rᵀ(m − t)), and the
+    TCP from the reflector with the encoders' orientation; the expected TCP at rest is the
+    nominal kinematics at the sagged link angles."""
     model = NominalModel(load_robot())
     reg = read_registration(synthetic_registration(tmp_path)).registration
     reg = replace(reg, offset=np.array([0.002, -0.003, 0.004]), compliance=1.0)
@@ -136,14 +134,11 @@ def test_the_frame_maps_the_tracker_into_the_base_and_takes_the_offset_off(
     q = np.radians([10.0, 40.0, -70.0, 20.0, 50.0, -30.0])
     tcp, rot = model.fk(q)
     reflector = reg.rotation @ (tcp + rot @ reg.offset) + reg.translation
-    cov = np.diag([1e-10, 4e-10, 9e-10])
-    e = frame.estimate(Estimate(reflector, cov, True, 0.003), q)
-    np.testing.assert_allclose(e.position, tcp, atol=1e-12)
-    np.testing.assert_allclose(e.covariance, reg.rotation.T @ cov @ reg.rotation, atol=1e-22)
-    assert e.age_s == 0.003 and e.status == EstimateStatus.OK
-    invalid = Estimate(np.full(3, math.nan), np.full((3, 3), math.nan), False, math.inf,
-                       EstimateStatus.NO_TRACK)
-    assert frame.estimate(invalid, q) is invalid
+    np.testing.assert_allclose(frame.point(reflector), tcp + rot @ reg.offset, atol=1e-12)
+    np.testing.assert_allclose(frame.tcp(reflector, q), tcp, atol=1e-12)
+    pose = frame.pose(TcpPose(reg.rotation @ tcp + reg.translation, reg.rotation @ rot))
+    np.testing.assert_allclose(pose.position, tcp, atol=1e-12)
+    np.testing.assert_allclose(pose.rotation, rot, atol=1e-12)
     sagged = q - model.gravity(q) / model.robot.stiffness
     np.testing.assert_allclose(frame.expected_tcp(q), model.fk(sagged)[0], atol=1e-15)
     assert float(np.linalg.norm(frame.expected_tcp(q) - tcp)) > 1e-4  # the sag is seen
