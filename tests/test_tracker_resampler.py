@@ -11,7 +11,6 @@ hold-last, the causal estimate and the fixed-lag smoothed estimate (3-D error no
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field
 
@@ -20,6 +19,7 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 from drivers.errors import ConfigError
+from drivers.tracker import kalman
 from drivers.tracker.resampler import Estimate, Measurement, Resampler, ResamplerConfig
 
 NS = 1_000_000_000
@@ -287,64 +287,76 @@ def test_stale_and_non_finite_are_counted() -> None:
 
 # -------------------------------------------------------------------------------- shapes
 @pytest.mark.parametrize("model", ["cv", "ca"])
-def test_filter_shapes_use_column_vectors(model: str) -> None:
-    """The filterpy state stays ``(n, 1)``; an update equals the hand-written Kalman update
-    and filterpy's own ``KalmanFilter.update`` with a column ``z``.
+def test_an_update_is_the_kalman_update_for_any_input_shape(model: str) -> None:
+    """An update equals the hand-written Kalman update of the stacked filter (state
+    ``[x, vx, (ax), y, …]`` ``(n, 1)``, covariance ``(n, n)``) and filterpy's own
+    ``KalmanFilter.predict``/``update`` with a column ``z``; the same sample given as ``(3,)``,
+    ``(3, 1)`` or a list gives the same state, bit for bit.
 
-    filterpy 1.4.5's ``update`` reshapes ``z`` itself, but any code next to it that mixes a
-    ``(3,)`` measurement with the ``(n, 1)`` state (the gate's innovation) broadcasts silently:
-    ``(3,) - (3, 1)`` is ``(3, 3)``. The resampler makes ``z`` a ``(3, 1)`` column; this checks
-    shapes and numbers, for a ``(3,)``, ``(3, 1)`` and list input."""
+    A ``(3,)`` measurement next to an ``(n, 1)`` state broadcasts silently (``(3,) - (3, 1)``
+    is ``(3, 3)``); the resampler takes any of these shapes to three floats. This checks shapes
+    and numbers."""
     cfg = ResamplerConfig(model=model)  # type: ignore[arg-type]
-    res = Resampler(cfg)
-    n = 6 if model == "cv" else 9
+    order = 2 if model == "cv" else 3
+    n = 3 * order
     sigma = np.array([10e-6, 20e-6, 30e-6])
-    rng = np.random.default_rng(0)
-    for k in range(20):
-        res.ingest(Measurement(k * 1_000_000, rng.normal(0, 1e-5, 3), sigma, True, k))
-    kf = res._kf
-    x0, p0 = kf.x.copy(), kf.P.copy()
+
+    def fed() -> Resampler:  # the same 20 samples, into a new resampler
+        res = Resampler(cfg)
+        rng = np.random.default_rng(0)
+        for k in range(20):
+            res.ingest(Measurement(k * 1_000_000, rng.normal(0, 1e-5, 3), sigma, True, k))
+        assert res._track is not None
+        return res
+
+    res = fed()
     assert res._track is not None
-    res_track = copy.deepcopy(res._track)
-    f, q = res._transition(1_000_000)
+    x0, p0 = kalman.stacked(res._track.state, order)
+    one = res._transition(1_000_000)
+    f = np.kron(np.eye(3), one.f[:order, :order])
+    q = np.kron(np.eye(3), one.q[:order, :order])
     z = np.array([1e-5, -2e-5, 3e-5])
     accepted = res.counters.accepted
     res.ingest(Measurement(20 * 1_000_000, z, sigma, True, 20))
     assert res.counters.accepted == accepted + 1
+    x, p = kalman.stacked(res._track.state, order)
     xp, pp = f @ x0, f @ p0 @ f.T + q
-    h, r = res._h, np.diag(sigma**2)
+    h, r = np.zeros((3, n)), np.diag(sigma**2)
+    h[np.arange(3), np.arange(3) * order] = 1.0
     k_gain = pp @ h.T @ np.linalg.inv(h @ pp @ h.T + r)
     x_expected = xp + k_gain @ (z.reshape(3, 1) - h @ xp)
-    assert kf.x.shape == (n, 1) and kf.P.shape == (n, n) and kf.y.shape == (3, 1)
-    np.testing.assert_allclose(kf.x, x_expected, rtol=1e-9, atol=1e-15)
+    assert x.shape == (n, 1) and p.shape == (n, n)
+    np.testing.assert_allclose(x, x_expected, rtol=1e-9, atol=1e-15)
     ref = KalmanFilter(dim_x=n, dim_z=3)
     ref.x, ref.P, ref.H = x0.copy(), p0.copy(), h
     ref.predict(F=f, Q=q)
     ref.update(z.reshape(3, 1), R=r)
-    np.testing.assert_allclose(kf.x, ref.x, rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(kf.P, ref.P, rtol=1e-6, atol=1e-18)
+    np.testing.assert_allclose(x, ref.x, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(p, ref.P, rtol=1e-6, atol=1e-18)
     for as_given in (z.reshape(3, 1), z.tolist()):  # the same sample in other shapes
-        other = Resampler(cfg)
-        other._kf.x, other._kf.P = x0.copy(), p0.copy()
-        other._track = copy.deepcopy(res_track)
+        other = fed()
         other.ingest(Measurement(20 * 1_000_000, as_given, sigma, True, 20))
-        np.testing.assert_allclose(other._kf.x, kf.x, rtol=1e-12, atol=1e-18)
+        assert other._track is not None and other._track.state == res._track.state
     est = res.estimate(res.clock.to_controller(20 * 1_000_000))
     assert est.position.shape == (3,) and est.covariance.shape == (3, 3)
 
 
 def test_drop_is_folded_predict_steps() -> None:
+    """A drop of two samples is three nominal steps folded into one (per axis: the three axes
+    share ``F`` and ``Q``), which is the closed-form step of three periods."""
     res = Resampler()
-    f1, q1 = res._transition(1_000_000)
-    f3, q3 = res._transition(3_000_000)
-    f, q = np.eye(9), np.zeros((9, 9))
+    one, three = res._transition(1_000_000), res._transition(3_000_000)
+    f, q = np.eye(3), np.zeros((3, 3))
     for _ in range(3):
-        f, q = f1 @ f, f1 @ q @ f1.T + q1
-    np.testing.assert_allclose(f3, f)
-    np.testing.assert_allclose(q3, q)
-    assert res._transition(1_100_000)[0][0, 1] == pytest.approx(1e-3)  # on the grid
-    assert res._transition(100_000)[0][0, 1] == pytest.approx(1e-4)  # off the grid: own dt
-    assert res._transition(1_500_000)[0][0, 1] == pytest.approx(1.5e-3)
+        f, q = one.f @ f, one.f @ q @ one.f.T + one.q
+    np.testing.assert_allclose(three.f, f)
+    np.testing.assert_allclose(three.q, q)
+    closed = kalman.white_noise(3, 3e-3, res.config.process_noise)
+    np.testing.assert_allclose(three.f, closed.f, rtol=1e-12)
+    np.testing.assert_allclose(three.q, closed.q, rtol=1e-12)
+    assert res._transition(1_100_000).f[0, 1] == pytest.approx(1e-3)  # on the grid
+    assert res._transition(100_000).f[0, 1] == pytest.approx(1e-4)  # off the grid: own dt
+    assert res._transition(1_500_000).f[0, 1] == pytest.approx(1.5e-3)
 
 
 # -------------------------------------------------------------------------------- config

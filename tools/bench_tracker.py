@@ -19,7 +19,7 @@ estimate is scored ``lag + 10 ms`` in the past. Errors are the 3-D norm, after 0
               evict caches, is printed next to it. The smoothed query is timed apart (it is
               for learning, not for the cycle).
 
-Goals (issue 5): causal ≤ 30 µm RMS, smoothed ≤ 10 µm, cost ≤ 50 µs per tick median.
+Goals: causal ≤ 30 µm RMS, smoothed ≤ 10 µm (issue 5); cost ≤ 40 µs per tick median (issue 17).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drivers.tracker.resampler import Resampler, ResamplerConfig
 from tests.test_tracker_resampler import HOST0_NS, Scores, Stream, make_stream, run
 
-GOALS = {"causal_rms_um": 30.0, "smoothed_rms_um": 10.0, "cost_median_us": 50.0}
+GOALS = {"causal_rms_um": 30.0, "smoothed_rms_um": 10.0, "cost_median_us": 40.0}
 
 
 def _scores(s: Scores) -> dict[str, float]:

@@ -1,9 +1,9 @@
 """Kalman resampler: tracker measurements in, a position estimate at any controller tick out.
 
 * :class:`ClockEstimator` and :class:`SynchronizedClock`: tracker → controller clock maps;
-* :class:`Resampler`: a filterpy :class:`~filterpy.kalman.KalmanFilter` (constant velocity or
-  constant acceleration per axis, state stacked per axis) on the measurement timestamps that
-  gates outliers with a chi-square test, predicts over drops and refuses to bridge gaps or beam
+* :class:`Resampler`: a Kalman filter (constant velocity or constant acceleration, three
+  independent axes: :mod:`drivers.tracker.kalman`) on the measurement timestamps that gates
+  outliers with a chi-square test, predicts over drops and refuses to bridge gaps or beam
   breaks; :meth:`Resampler.estimate` predicts it to a controller tick (causal) and
   :meth:`Resampler.smoothed` gives a fixed-lag Rauch-Tung-Striebel estimate for learning.
 
@@ -11,26 +11,28 @@ Nothing here raises inside the cycle: :meth:`Resampler.ingest` counts what it di
 :meth:`Resampler.estimate` returns a ``valid`` flag. Only the configuration raises
 (:class:`~drivers.errors.ConfigError`).
 
-Design notes: docs/resampler-clock-estimation.md, docs/resampler-tracker-trouble.md.
+Design notes: docs/resampler-clock-estimation.md, docs/resampler-tracker-trouble.md,
+docs/resampler-per-axis-filter.md.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import IntEnum
 from typing import Literal
 
 import numpy as np
-from filterpy.common import Q_continuous_white_noise
-from filterpy.kalman import KalmanFilter
-from scipy.stats import chi2
 
 from drivers.errors import ConfigError
+from drivers.tracker import kalman
+from drivers.tracker.kalman import RtsStep, State, Transitions
 
 _NS = 1_000_000_000
-_CACHE_MAX = 64
+_EYE = np.eye(3)  # the transition into the first step of a track (not used by the smoother)
+_NAN3, _NAN33 = np.full(3, np.nan), np.full((3, 3), np.nan)  # copied for invalid estimates
+_F64 = np.dtype(float)
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,14 +200,11 @@ class ResamplerConfig:
         need(self.clock in ("estimate", "synchronized"), "clock", '"estimate" or "synchronized"')
 
 
-def _inv3(s: np.ndarray) -> np.ndarray:
-    """Inverse of a ``(3, 3)`` matrix by its adjugate (numpy's ``inv`` costs ~15 µs here)."""
-    (a, b, c), (d, e, f), (g, h, i) = s.tolist()
-    co0, co1, co2 = e * i - f * h, f * g - d * i, d * h - e * g
-    inv_det = 1.0 / (a * co0 + b * co1 + c * co2)
-    return np.array([[co0, c * h - b * i, b * f - c * e],
-                     [co1, a * i - c * g, c * d - a * f],
-                     [co2, b * g - a * h, a * e - b * d]]) * inv_det
+def _xyz(a: np.ndarray | list[float]) -> list[float]:
+    """Three numbers ``(3,)`` or ``(3, 1)`` as a list of Python floats."""
+    if type(a) is np.ndarray and a.shape == (3,) and a.dtype is _F64:
+        return a.tolist()  # the usual case, without the conversions
+    return np.asarray(a, dtype=float).reshape(3).tolist()
 
 
 class ClockEstimator:
@@ -457,26 +456,27 @@ class ResamplerCounters:
 
 @dataclass(slots=True)
 class _Step:
-    """One filter step kept for the fixed-lag smoother; arrays are ``(n, 1)`` and ``(n, n)``."""
+    """One filter step kept for the fixed-lag smoother (states of :mod:`~drivers.tracker.kalman`,
+    immutable: kept by reference)."""
 
     t_ns: int
-    x_prior: np.ndarray
-    p_prior: np.ndarray
-    x_post: np.ndarray
-    p_post: np.ndarray
-    f: np.ndarray  # transition from the previous step to this one
-    ct: np.ndarray | None = None  # RTS gain transposed to the next step, computed once
+    prior: State
+    post: State
+    f: np.ndarray  # (3, 3) per-axis transition from the previous step to this one
+    back: RtsStep | None = None  # the smoother's step from the next step to this one, made once
 
 
-@dataclass
+@dataclass(slots=True)
 class _Track:
-    """Mutable filter bookkeeping between (re)initialisations."""
+    """Mutable filter bookkeeping between (re)initialisations: the filtered ``state`` at
+    ``t_ns`` and the smoother's ``window`` (its last step holds ``state``)."""
 
+    state: State
+    window: deque[_Step]
     t_ns: int = 0
     t_accepted_ns: int = 0
     samples: int = 0
     rejected_in_row: int = 0
-    window: deque[_Step] = field(default_factory=deque)
 
 
 class Resampler:
@@ -486,32 +486,24 @@ class Resampler:
     controller tick and :meth:`smoothed` for a fixed-lag estimate. Memory is bounded: the
     smoother keeps ``2·lag/period + 16`` steps, the transition cache at most 64 entries.
 
-    State vector (``n = 6`` for CV, ``9`` for CA), stacked per axis:
-    ``[x, vx, (ax), y, vy, (ay), z, vz, (az)]`` in m, m/s, m/s². The measurement ``z`` is passed
-    to filterpy as a ``(3, 1)`` column vector.
+    The state is one small filter per axis (:mod:`drivers.tracker.kalman`): position,
+    velocity and (CA) acceleration in m, m/s, m/s², and their covariance; the three axes share
+    ``F`` and ``Q`` and never couple.
     """
 
     def __init__(self, config: ResamplerConfig | None = None) -> None:
         self.config = config or ResamplerConfig()
         cfg = self.config
         self._order = 2 if cfg.model == "cv" else 3
-        n = 3 * self._order
-        self._n = n
-        self._pos_idx = np.arange(3) * self._order
-        self._period_ns = round(cfg.period_s * _NS)
+        self._velocity_var = cfg.init_velocity_sigma**2
+        self._accel_var = cfg.init_accel_sigma**2 if self._order == 3 else 0.0
         self._gap_ns = round(cfg.max_gap_s * _NS)
         self._valid_age_s = cfg.max_gap_s + cfg.nominal_latency_s
-        self._gate = float(chi2.ppf(cfg.gate_probability, 3))
+        self._gate = kalman.chi2_3_quantile(cfg.gate_probability)
         self._lag_ns = round(cfg.lag_s * _NS)
         self._lag_steps = max(1, round(cfg.lag_s / cfg.period_s))
         self._window_len = 2 * self._lag_steps + 16
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        h = np.zeros((3, n))
-        h[np.arange(3), self._pos_idx] = 1.0
-        self._h = h
-        self._kf = KalmanFilter(dim_x=n, dim_z=3)
-        self._kf.H = h
-        self._g = h.copy()  # (3, n) position-from-state map for a prediction of dt
+        self._transition = Transitions(self._order, cfg.period_s, cfg.process_noise)
         self.clock: ClockEstimator | SynchronizedClock = make_clock(cfg)
         self._sync = self.clock if isinstance(self.clock, SynchronizedClock) else None
         self.counters = ResamplerCounters()
@@ -536,45 +528,8 @@ class Resampler:
         self._distinct = 0
         self._noisy = False  # the stream has shown its noise (frozen_after distinct in a row)
         self._frozen = False
-        self._transition(self._period_ns)  # precompute the nominal F and Q
 
     # ----------------------------------------------------------------------------- model
-    def _transition(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """``F`` ``(n, n)`` and ``Q`` ``(n, n)`` for a step of ``dt_ns``, cached.
-
-        A multiple ``k`` of the nominal period (a drop) is ``k`` nominal predict steps folded
-        into one: ``F_k = F^k``, ``Q_k = Σ F^i Q F^iᵀ``; any other step is built for its own
-        ``dt`` (rounded to 1 µs).
-        """
-        k = round(dt_ns / self._period_ns)
-        if k >= 1 and abs(dt_ns - k * self._period_ns) * 4 <= self._period_ns:
-            key = k * self._period_ns  # on the grid (within a quarter period)
-        else:
-            key = -max(1, round(dt_ns / 1000))  # negative: off-grid, in µs
-        hit = self._cache.get(key)
-        if hit is not None:
-            return hit
-        if len(self._cache) >= _CACHE_MAX:
-            self._cache.pop(next(c for c in self._cache if c != self._period_ns))
-        if key > 0:
-            f1, q1 = self._cache.get(self._period_ns) or self._build(self.config.period_s)
-            f, q = np.eye(self._n), np.zeros((self._n, self._n))
-            for _ in range(key // self._period_ns):
-                f, q = f1 @ f, f1 @ q @ f1.T + q1
-            entry = (f, q)
-        else:
-            entry = self._build(-key * 1e-6)
-        self._cache[key] = entry
-        return entry
-
-    def _build(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        f1 = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        f1 = f1[: self._order, : self._order]
-        f = np.kron(np.eye(3), f1)
-        q = Q_continuous_white_noise(self._order, dt, self.config.process_noise, block_size=3,
-                                     order_by_dim=True)
-        return f, np.asarray(q, dtype=float)
-
     def _q_pos(self, dt: float) -> float:
         """Position variance added by the process noise over ``dt`` s, m²."""
         dt = abs(dt)
@@ -586,8 +541,7 @@ class Resampler:
     def ingest(self, m: Measurement) -> None:
         """Feed one measurement (in stream order). Never raises for bad data; counts it."""
         counters = self.counters
-        pos = np.asarray(m.position, dtype=float).reshape(3, 1)
-        p = pos.ravel().tolist()
+        p = _xyz(m.position)
         # the receiver orders the stream: a timestamp going back is the clock stepping back
         back = m.t_ns < self._prev_t or (m.t_ns == self._prev_t and p != self._prev_p)
         self._prev_t, self._prev_p = m.t_ns, p
@@ -611,8 +565,7 @@ class Resampler:
         if track is not None and m.t_ns <= track.t_ns:
             counters.stale += 1
             return
-        sig = np.asarray(m.sigma, dtype=float).reshape(3)
-        sx, sy, sz = sig.tolist()
+        sx, sy, sz = _xyz(m.sigma)
         if not (m.valid and math.isfinite(p[0] + p[1] + p[2] + sx + sy + sz)
                 and sx > 0 and sy > 0 and sz > 0):
             counters.invalid += 1
@@ -621,33 +574,24 @@ class Resampler:
         if self._repeated(p):
             counters.frozen += 1
             return
-        r = np.zeros((3, 3))
-        r.flat[::4] = sx * sx, sy * sy, sz * sz
+        r = (sx * sx, sy * sy, sz * sz)
         if track is None:
-            self._init(m.t_ns, pos, r)
+            self._init(m.t_ns, p, r)
             return
         dt_ns = m.t_ns - track.t_ns
         if dt_ns > self._gap_ns:
             counters.gaps += 1
-            self._init(m.t_ns, pos, r)
+            self._init(m.t_ns, p, r)
             return
-        kf = self._kf
-        f, q = self._transition(dt_ns)
-        kf.predict(F=f, Q=q)
-        x_prior, p_prior = kf.x_prior, kf.P_prior  # copies made by filterpy
-        # innovation and its covariance, needed for the gate before any update
-        o = self._order  # H only selects every o-th state: slices are views, no copies
-        pht = p_prior[:, ::o]  # P Hᵀ, (n, 3)
-        y = pos - x_prior[::o]  # (3, 1)
-        s = pht[::o] + r  # H P Hᵀ + R, (3, 3)
-        si = _inv3(s)
-        nis = float((y.T @ si @ y)[0, 0])
+        transition = self._transition(dt_ns)
+        prior = post = kalman.predict(track.state, transition)
+        nis = kalman.nis(prior, p, r)  # the gate's, before any update
         track.t_ns = m.t_ns
         warm = track.samples >= self.config.warmup_samples
         if warm:
             self._watch_nis(nis, m.t_ns)
         if not warm or nis <= self._gate:
-            self._update(y, pht, s, si)
+            post = kalman.update(prior, p, r)
             counters.accepted += 1
             if warm:
                 self._nis_sum += nis
@@ -660,12 +604,10 @@ class Resampler:
             track.rejected_in_row += 1
             if track.rejected_in_row >= self.config.reopen_after:
                 counters.reopened += 1
-                self._init(m.t_ns, pos, r)
+                self._init(m.t_ns, p, r)
                 return
-        # filterpy and _update rebind x and P (never write in place): references suffice
-        track.window.append(_Step(m.t_ns, x_prior, p_prior, kf.x, kf.P, f))
-        if len(track.window) > self._window_len:
-            track.window.popleft()
+        track.state = post
+        track.window.append(_Step(m.t_ns, prior, post, transition.f))  # drops the oldest
 
     def _repeated(self, p: list[float]) -> bool:
         """True if valid position ``p`` ``(3,)`` m belongs to a frozen stream (``frozen_after``):
@@ -703,34 +645,10 @@ class Resampler:
             self.counters.degraded += 1
             self._degraded_ns = t_ns
 
-    def _update(self, y: np.ndarray, pht: np.ndarray, s: np.ndarray, si: np.ndarray) -> None:
-        """The Kalman update of the filterpy filter from the gate's own products.
-
-        The same equations as :meth:`filterpy.kalman.KalmanFilter.update` with column vectors
-        (``y`` ``(3, 1)``, ``P Hᵀ`` ``(n, 3)``, ``S`` and ``S⁻¹`` ``(3, 3)``), reusing what the
-        gate computed; filterpy's own update repeats them and copies its inputs (27 µs of the
-        50 µs budget on the CI VM). ``P = P - K S Kᵀ``, symmetrised; the attributes filterpy
-        keeps after an update (``y``, ``S``, ``SI``, ``K``, ``x_post``, ``P_post``) are set.
-        """
-        kf = self._kf
-        k = pht @ si
-        kf.x = kf.x + k @ y
-        p = kf.P - k @ pht.T
-        kf.P = 0.5 * (p + p.T)
-        kf.y, kf.S, kf.SI, kf.K = y, s, si, k
-        kf.x_post, kf.P_post = kf.x, kf.P
-
-    def _init(self, t_ns: int, pos: np.ndarray, r: np.ndarray) -> None:
-        cfg = self.config
-        x = np.zeros((self._n, 1))
-        x[self._pos_idx] = pos
-        var = [0.0, cfg.init_velocity_sigma**2, cfg.init_accel_sigma**2][: self._order]
-        p = np.diag(np.tile(var, 3))
-        p[np.ix_(self._pos_idx, self._pos_idx)] = r
-        self._kf.x, self._kf.P = x, p
-        self._track = _Track(t_ns=t_ns, t_accepted_ns=t_ns, samples=1)
-        self._track.window.append(_Step(t_ns, x.copy(), p.copy(), x.copy(), p.copy(),
-                                        np.eye(self._n)))
+    def _init(self, t_ns: int, z: list[float], r: tuple[float, float, float]) -> None:
+        state = kalman.initial(z, r, self._velocity_var, self._accel_var)
+        window = deque([_Step(t_ns, state, state, _EYE)], maxlen=self._window_len)
+        self._track = _Track(state, window, t_ns=t_ns, t_accepted_ns=t_ns, samples=1)
         self.counters.accepted += 1
 
     # ---------------------------------------------------------------------------- output
@@ -740,20 +658,16 @@ class Resampler:
         consistent); NaN before any."""
         return self._nis_sum / self._nis_count if self._nis_count else math.nan
 
-    def _predict_pos(self, x: np.ndarray, p: np.ndarray, dt: float) -> tuple[np.ndarray,
-                                                                                np.ndarray]:
-        """Position ``(3,)`` m and covariance ``(3, 3)`` m² of state ``x`` ``(n, 1)``, ``P``
-        ``(n, n)`` predicted by ``dt`` s."""
-        g, o = self._g, self._order
-        coeff = (1.0, dt, 0.5 * dt * dt)[:o]
-        g[0, :o] = g[1, o : 2 * o] = g[2, 2 * o :] = coeff
-        pos = (g @ x).reshape(3)
-        cov = g @ p @ g.T
-        cov.flat[::4] += self._q_pos(dt)
-        return pos, cov
+    def _estimate(self, state: State, dt: float, age_s: float) -> Estimate:
+        """The valid estimate of the position of ``state`` predicted by ``dt`` s."""
+        pos, var = kalman.position(state, dt)
+        q = self._q_pos(dt)
+        cov = np.zeros((3, 3))
+        cov[0, 0], cov[1, 1], cov[2, 2] = var[0] + q, var[1] + q, var[2] + q
+        return Estimate(np.array(pos), cov, True, age_s)
 
     def _invalid(self, age_s: float, status: EstimateStatus) -> Estimate:
-        return Estimate(np.full(3, np.nan), np.full((3, 3), np.nan), False, age_s, status)
+        return Estimate(_NAN3.copy(), _NAN33.copy(), False, age_s, status)
 
     @property
     def stream_status(self) -> EstimateStatus:
@@ -793,8 +707,7 @@ class Resampler:
             return self._invalid(age_s, EstimateStatus.WARMING_UP)
         if age_s > self._valid_age_s:
             return self._invalid(age_s, EstimateStatus.TOO_OLD)
-        pos, cov = self._predict_pos(self._kf.x, self._kf.P, (t_trk - track.t_ns) / _NS)
-        return Estimate(pos, cov, True, age_s)
+        return self._estimate(track.state, (t_trk - track.t_ns) / _NS, age_s)
 
     def smoothed(self, t_ctrl_ns: int) -> Estimate:
         """Fixed-lag smoothed estimate at controller time ``t_ctrl_ns`` (ns).
@@ -823,14 +736,11 @@ class Resampler:
         while steps[k].t_ns > t_trk:
             k -= 1
         end = min(len(steps) - 1, k + self._lag_steps)
-        xs, ps = steps[end].x_post, steps[end].p_post
-        for j in range(end - 1, k - 1, -1):
-            cur, nxt = steps[j], steps[j + 1]
-            ct = cur.ct
-            if ct is None:  # Cᵀ = P⁻_{j+1}⁻¹ F P_j (P symmetric); fixed once j+1 exists
-                ct = cur.ct = np.linalg.solve(nxt.p_prior, nxt.f @ cur.p_post)
-            xs = cur.x_post + ct.T @ (xs - nxt.x_prior)
-            ps = cur.p_post + ct.T @ (ps - nxt.p_prior) @ ct
+        back: list[RtsStep] = []
+        for cur, nxt in zip(steps[k:end], steps[k + 1 : end + 1], strict=True):
+            if cur.back is None:  # fixed once the next step exists
+                cur.back = RtsStep.of(cur.post, nxt.prior, nxt.f, self._order)
+            back.append(cur.back)
+        state = kalman.rts(steps[end].post, back, self._order)
         dt = (t_trk - steps[k].t_ns) / _NS
-        pos, cov = self._predict_pos(xs, ps, dt)
-        return Estimate(pos, cov, True, dt)
+        return self._estimate(state, dt, dt)
