@@ -64,6 +64,7 @@ def main() -> None:
              "cascade": []}
     totals = []
     lam_d = 0.12
+    sigma = np.full(3, 1e-5)
     for k in range(args.cycles):
         lam = (k * 1e-3 * lam_d) % 1.0
         q_r, qd_r, qdd_r = reference.reference(lam, lam_d, 0.0)
@@ -72,9 +73,9 @@ def main() -> None:
         x = np.asarray(path.position(lam))
         seen = ROTATION @ (x + model.fk(q)[1] @ OFFSET) + TRANSLATION  # the reflector
         now = k * 1_000_000
-        t0 = time.perf_counter_ns()
-        res.ingest(Measurement(now - 3_000_000, seen + rng.normal(0, 1e-5, 3),
-                               np.full(3, 1e-5), True, now))
+        sample = Measurement(now - 3_000_000, seen + rng.normal(0, 1e-5, 3), sigma, True, now)
+        t0 = time.perf_counter_ns()  # the sample as the cycle reads it: decoded, not timed here
+        res.ingest(sample)
         est = res.estimate(now)
         t1 = time.perf_counter_ns()
         x_tcp = tracker.tcp(est.position, q) if est.valid else None
