@@ -11,6 +11,10 @@ control cycle:
    Σ q_G[m]`` (19) over ``m = −N_q … N_q``;
 3. return ``u[l_{k+1}]`` with the lead applied as a *time*.
 
+The entries of u whose window straddles the trial seam are finished when index N − 1 is updated;
+their sums are kept current as α changes, so that finishing them is a clip, not 2N_q filters in
+one cycle (docs/ilc-trial-seam.md).
+
 What the paper leaves open, decided here (each with a test in ``tests/test_ilc.py``): docs/ilc-*.md
 (σ in path indices, lead, crossed intervals, standstill, closed path and trials, trial seam,
 invalid measurement, bounds).
@@ -165,51 +169,163 @@ class IlcConfig:
 
 
 def _crossed(cfg: IlcConfig, l_prev: int | None, lam_prev: float, l_k: int, lam_k: float,
-             ) -> tuple[list[int], list[float]]:
-    """Intervals entered this cycle and their interpolation weights (0 = last cycle, 1 = now).
+             ) -> list[tuple[int, float]]:
+    """Intervals entered this cycle with their interpolation weights (0 = last cycle, 1 = now).
 
     Shared by the online and the batch implementation so that both assign the same samples.
     """
     n = cfg.n_intervals
     if l_prev is None:
-        return [l_k], [1.0]
+        return [(l_k, 1.0)]
     if l_k == l_prev:
-        return [], []
+        return []
     d = (l_k - l_prev) % n if cfg.closed else l_k - l_prev
     if d <= 0 or d > n // 2:
-        return [l_k], [1.0]
+        return [(l_k, 1.0)]
+    delta = cfg.delta
     if cfg.closed:  # unwrap λ so that lam_p is near l_prev·δ and lam_now lies ahead of it
-        lam_p = lam_prev - round(lam_prev - l_prev * cfg.delta)
+        lam_p = lam_prev - round(lam_prev - l_prev * delta)
         lam_now = lam_p + ((lam_k - lam_p) % 1.0)
     else:
         lam_p, lam_now = lam_prev, lam_k
     span = lam_now - lam_p
-    idx, wts = [], []
-    for j in range(1, d + 1):
-        m_u = l_prev + j
-        w = 1.0 if span <= 0 else min(max((m_u * cfg.delta - lam_p) / span, 0.0), 1.0)
-        idx.append(m_u % n)
-        wts.append(w)
-    return idx, wts
+    crossed = []
+    for m_u in range(l_prev + 1, l_prev + d + 1):
+        w = 1.0 if span <= 0 else (m_u * delta - lam_p) / span
+        crossed.append((m_u % n, 0.0 if w < 0.0 else 1.0 if w > 1.0 else w))  # clipped to [0, 1]
+    return crossed
 
 
-def _filter_at(cfg: IlcConfig, alpha: FloatArray, j: int) -> FloatArray:
-    """(19) at index j: Σ q α[j − m] / Σ q, ``(n_joints,)`` rad; open path: renormalised ends."""
-    n, nq = cfg.n_intervals, cfg.n_q
-    taps = cfg.taps
-    if cfg.closed:
-        idx = np.arange(j - nq, j + nq + 1) % n
-        out = taps @ alpha[idx]
-    else:
-        lo, hi = max(j - nq, 0), min(j + nq, n - 1)
-        t = taps[lo - (j - nq): hi - (j - nq) + 1]
-        out = (t @ alpha[lo: hi + 1]) / t.sum()
-    u_max = cfg.u_max_array()
-    return np.clip(out, -u_max, u_max)
+class _SeamSums:
+    """The filters (19) across the trial seam, kept current as α changes, for one configuration.
+
+    The seam's entries (``IlcConfig.seam``) are filtered only when index N − 1 is updated, and
+    their windows then need α up to N − 1. Instead of running those 2N_q filters in that one
+    cycle, ``sums`` holds their unclipped value for the α of the moment: every write of α inside
+    the seam's band (the indices their windows cover) adds its change times the taps it meets
+    (an outer product), and :meth:`finish` only clips ``sums`` into u.
+
+    Rows p = 0 … R − 1 of ``sums`` ``(R, n_joints)`` are u[N − N_q + p] (mod N: on a closed path
+    R = 2N_q, the last N_q and the first N_q entries; on an open one R = N_q, windows cut at
+    N − 1 and renormalised). Band positions b = 0 … B − 1 are α[N − 2N_q + b] (mod N; B = 4N_q
+    closed, 2N_q open).
+    """
+
+    def __init__(self, cfg: IlcConfig, u: FloatArray) -> None:
+        n, nq, nj = cfg.n_intervals, cfg.n_q, cfg.n_joints
+        self.n, self.n_q = n, nq
+        rows, width = (2 * nq, 4 * nq) if cfg.closed else (nq, 2 * nq)
+        weights = np.zeros((rows, width))  # sums = weights @ α[band]
+        for p in range(rows):
+            cut = cfg.taps[: width - p]  # window of row p: band positions p … p + 2N_q
+            weights[p, p: p + cut.size] = cut if cfg.closed else cut / cut.sum()
+        self._weights = weights
+        self._band = (np.arange(width) + n - 2 * nq) % n
+        #: α[l] is in the band iff ``l >= band_from or l < band_to``
+        self.band_from, self.band_to = n - 2 * nq, (2 * nq if cfg.closed else 0)
+        self._taps_of = np.ascontiguousarray(weights.T)[:, :, None]  # (B, R, 1): α[b]'s taps
+        self.sums = np.zeros((rows, nj))
+        self._work = np.zeros((rows, nj))
+        self._hi = np.tile(cfg.u_max_array(), nq)  # the bound of a half's rows, raveled
+        self._lo = -self._hi
+        # (the raveled sums, the raveled u entries) of the rows p < N_q and p ≥ N_q
+        halves = [(self.sums[:nq], u[n - nq:])] + ([(self.sums[nq:], u[:nq])] if cfg.closed
+                                                  else [])
+        self._halves = [(a.reshape(-1), b.reshape(-1)) for a, b in halves]
+
+    def add(self, li: int, change: FloatArray) -> None:
+        """α[li] changed by ``change`` ``(n_joints,)`` rad; li is in the band."""
+        taps = self._taps_of[(li - (self.n - 2 * self.n_q)) % self.n]
+        np.dot(taps, change[None, :], out=self._work)  # the outer product: BLAS beats a ufunc
+        self.sums += self._work
+
+    def reset(self, alpha: FloatArray) -> None:
+        """Recompute the sums for the whole table ``alpha`` ``(N, n_joints)`` rad."""
+        np.matmul(self._weights, alpha[self._band], out=self.sums)
+
+    def finish(self) -> None:
+        """Write the seam's entries of u (rad), clipped to ±u_max."""
+        for sums, u in self._halves:
+            _clip_into(sums, self._lo, self._hi, u)
+
+
+def _clip_into(value: FloatArray, lo: FloatArray, hi: FloatArray, out: FloatArray) -> None:
+    """``out = clip(value, lo, hi)`` without allocating (``value`` may be ``out``); two ufuncs
+    cost half of what ``np.clip``'s wrapper does."""
+    np.minimum(value, hi, out=out)
+    np.maximum(out, lo, out=out)
+
+
+class _Filter:
+    """(19) at j = l − N_q into u (rad), clipped to ±u_max, when α[l] is updated: the window
+    α[l − 2N_q … l] is a slice of the table (the windows that wrap are the seam's)."""
+
+    def __init__(self, cfg: IlcConfig, alpha: FloatArray, u: FloatArray) -> None:
+        self._alpha, self._u, self._taps, self._n_q = alpha, u, cfg.taps, cfg.n_q
+        self.first = 2 * cfg.n_q if cfg.closed else cfg.n_q  #: the first l filtered at once
+        self._hi = cfg.u_max_array()
+        self._lo = -self._hi
+        self._bounded = bool(np.isfinite(self._hi).any())
+
+    def at(self, li: int) -> None:
+        """u[li − N_q] from α; li ≥ :attr:`first`."""
+        nq = self._n_q
+        out = self._u[li - nq]
+        if li >= 2 * nq:
+            np.dot(self._taps, self._alpha[li - 2 * nq: li + 1], out=out)
+        else:  # open path, window cut at index 0: renormalised over the taps that exist
+            taps = self._taps[2 * nq - li:]
+            np.dot(taps, self._alpha[: li + 1], out=out)
+            out /= taps.sum()
+        if self._bounded:
+            _clip_into(out, self._lo, self._hi, out)
+
+
+class _PdTerms:
+    """K_p,ilc e_q + K_d,ilc ė_q (rad) of this sample and of the last valid one, for (10).
+
+    Buffers made once: a sample is copied into one ``(2 n_joints,)`` vector, checked and turned
+    into its term by two BLAS calls; the two terms are the rows of one ``(2, n_joints)`` array, so
+    that the term interpolated between them is one more.
+    """
+
+    def __init__(self, kp: FloatArray, kd: FloatArray) -> None:
+        nj = kp.size
+        self._gains = np.hstack([np.diag(kp), np.diag(kd)])  # (n, 2n): K_p e + K_d ė
+        self._sample = np.zeros(2 * nj)
+        self._e, self._ed = self._sample[:nj], self._sample[nj:]
+        self._terms = np.zeros((2, nj))
+        self._weights = np.zeros(2)
+        self._now = 1  # row of this sample's term; the other is the last valid sample's
+        self.now = self._terms[1]  #: this sample's term, ``(n_joints,)`` rad
+
+    def take(self, e_q: ArrayLike, ed_q: ArrayLike) -> bool:
+        """This sample's term into :attr:`now`; False (and no term) if e_q or ė_q is not finite."""
+        self._e[:] = e_q
+        self._ed[:] = ed_q
+        values = self._sample.tolist()  # Python floats: no NumPy warning for inf or NaN
+        if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
+            return False  # (a finite sum is the common case; an overflowed one is rechecked)
+        np.dot(self._gains, self._sample, out=self.now)
+        return True
+
+    def keep(self) -> None:
+        """This sample's term becomes the last valid one (no copy: the rows swap roles)."""
+        self._now ^= 1
+        self.now = self._terms[self._now]
+
+    def between(self, w: float, out: FloatArray) -> None:
+        """The term interpolated at w (0: the last valid sample's, 1: this one's) into ``out``."""
+        self._weights[self._now] = w
+        self._weights[self._now ^ 1] = 1.0 - w
+        np.dot(self._weights, self._terms, out=out)
 
 
 class PathIlc:
     """Online path ILC, Algorithm 1 — mutable state for one :class:`IlcConfig`.
+
+    :meth:`step` allocates nothing but the copy it returns and the short list of the intervals a
+    cycle enters: the PD terms, the rows it writes and the output live in buffers made here.
 
     Attributes:
         learning: update α and u (line 2–6 of Algorithm 1); off = pure feedforward.
@@ -220,22 +336,23 @@ class PathIlc:
     def __init__(self, config: IlcConfig) -> None:
         self.config = config
         n, nj = config.n_intervals, config.n_joints
+        self._n, self._closed = n, config.closed
         self._alpha = np.zeros((n, nj))
         self._u = np.zeros((n, nj))
         self._visited = np.zeros(n, dtype=bool)
-        self._seam = config.seam()
-        self._kp, self._kd = config.kp_array(), config.kd_array()
-        self._du_max = config.du_max_array()
+        self._seam = _SeamSums(config, self._u)
+        self._filter = _Filter(config, self._alpha, self._u)
+        self._pd = _PdTerms(config.kp_array(), config.kd_array())
+        self._limit = _RateLimit(config.du_max_array())
+        self._lead_s = config.t_d
+        self._old = np.zeros(nj)  # α[l] before its update, for the seam's sums
         self.learning = True
         self.output = True
         self.trial = 0
         self._dirty = False
         self._l_prev: int | None = None
         self._lam_prev = 0.0
-        self._e_prev = np.zeros(nj)
-        self._ed_prev = np.zeros(nj)
         self._valid_prev = False
-        self._out = np.zeros(nj)
         self.updates = 0  #: intervals updated (learned or held for invalid) since construction
 
     @property
@@ -261,9 +378,10 @@ class PathIlc:
             raise ConfigError(f"ilc tables: expected shape {shape}, got {a.shape} and {b.shape}")
         self._alpha[:] = a
         self._u[:] = b
+        self._seam.reset(self._alpha)
 
     def begin_trial(self) -> None:
-        """Start a new trial: run pending seam filters, clear the once-per-trial mask.
+        """Start a new trial: finish pending seam filters, clear the once-per-trial mask.
 
         The next :meth:`step` is the trial's first sample: it updates its own interval only,
         with its own error (no interpolation from the cycle before), as in :func:`batch_trial`.
@@ -278,30 +396,36 @@ class PathIlc:
         self.trial += 1
 
     def _flush(self) -> None:
-        if not self._dirty:
-            return
-        for j in np.flatnonzero(self._seam):
-            self._u[j] = _filter_at(self.config, self._alpha, int(j))
-        self._dirty = False
+        if self._dirty:
+            self._seam.finish()
+            self._dirty = False
 
-    def _update(self, li: int, e: FloatArray | None, ed: FloatArray | None) -> None:
-        """Lines 3–5 of Algorithm 1 for interval li (e None: invalid, α[li] = u[li])."""
-        cfg = self.config
+    def _update(self, li: int, ok: bool, w: float) -> None:
+        """Lines 3–5 of Algorithm 1 for interval li: α by (10) from this cycle's PD term (w < 1:
+        interpolated from the last sample's), or α = u if the sample is invalid (``ok`` false);
+        then (19) at li − N_q, or, for the seam's entries, the change into their sums."""
         if self._visited[li]:
             return
         self._visited[li] = True
         self.updates += 1
-        if e is None or ed is None:
-            self._alpha[li] = self._u[li]
+        row, u, seam = self._alpha[li], self._u, self._seam
+        in_band = li >= seam.band_from or li < seam.band_to
+        if in_band:
+            self._old[:] = row
+        if not ok:
+            row[:] = u[li]
+        elif w < 1.0 and self._valid_prev:
+            self._pd.between(w, row)  # e and ė interpolated at the interval's centre
+            row += u[li]  # (10)
         else:
-            self._alpha[li] = self._u[li] + self._kp * e + self._kd * ed  # (10)
+            np.add(u[li], self._pd.now, out=row)  # (10)
         self._dirty = True
-        j = li - cfg.n_q
-        if cfg.closed:
-            j %= cfg.n_intervals
-        if j >= 0 and not self._seam[j]:
-            self._u[j] = _filter_at(cfg, self._alpha, j)  # (19)
-        if li == cfg.n_intervals - 1:
+        if in_band:
+            np.subtract(row, self._old, out=self._old)
+            seam.add(li, self._old)
+        if li >= self._filter.first:  # below, u[li − N_q] is the seam's
+            self._filter.at(li)  # (19)
+        if li == self._n - 1:
             self._flush()
 
     def step(self, lam_k: float, lam_dot: float, e_q: ArrayLike, ed_q: ArrayLike, valid: bool,
@@ -319,38 +443,53 @@ class PathIlc:
         Returns:
             The correction u[l_{k+1}], ``(n_joints,)`` rad (a copy), bounded in size and rate.
         """
-        cfg = self.config
         if not lam_dot > 0:  # also NaN
-            return self._out.copy()
-        e = np.asarray(e_q, dtype=float)
-        ed = np.asarray(ed_q, dtype=float)
-        ok = bool(valid) and bool(np.isfinite(e).all() and np.isfinite(ed).all())
-        l_k = cfg.index(lam_k)
-        wrapped = (cfg.closed and self._l_prev is not None and l_k < self._l_prev
-                   and (l_k - self._l_prev) % cfg.n_intervals <= cfg.n_intervals // 2)
-        if self.learning:
-            idx, wts = _crossed(cfg, self._l_prev, self._lam_prev, l_k, lam_k)
-            for li, w in zip(idx, wts, strict=True):
+            return self._limit.out.copy()
+        n, l_prev = self._n, self._l_prev
+        ok = bool(valid) and self._pd.take(e_q, ed_q)
+        l_k = math.floor(lam_k * n + 0.5)
+        l_k = l_k % n if self._closed else min(max(l_k, 0), n - 1)
+        wrapped = (self._closed and l_prev is not None and l_k < l_prev
+                   and (l_k - l_prev) % n <= n // 2)
+        if self.learning and l_k != l_prev:
+            for li, w in _crossed(self.config, l_prev, self._lam_prev, l_k, lam_k):
                 if wrapped and li == 0:  # λ passed 1 → 0 on a closed path: a new trial
                     self._new_trial()
-                if not ok:
-                    self._update(li, None, None)
-                elif self._valid_prev and w < 1.0:
-                    self._update(li, self._e_prev + w * (e - self._e_prev),
-                                 self._ed_prev + w * (ed - self._ed_prev))
-                else:
-                    self._update(li, e, ed)
+                self._update(li, ok, w)
         elif wrapped:
             self._new_trial()
         self._l_prev, self._lam_prev = l_k, lam_k
         if ok:
-            self._e_prev, self._ed_prev = e.copy(), ed.copy()
+            self._pd.keep()
         self._valid_prev = ok
-        lead = cfg.index(lam_k + lam_dot * (t_s + cfg.t_d))  # λ(t_{k+1} + t_d)
-        target = self._u[lead] if self.output else np.zeros(cfg.n_joints)
-        step = self._du_max * max(t_s, 0.0)
-        self._out = self._out + np.clip(target - self._out, -step, step)
-        return self._out.copy()
+        lead = math.floor((lam_k + lam_dot * (t_s + self._lead_s)) * n + 0.5)  # λ(t_{k+1} + t_d)
+        lead = lead % n if self._closed else min(max(lead, 0), n - 1)
+        return self._limit.toward(self._u[lead] if self.output else None, t_s)
+
+
+class _RateLimit:
+    """The output, moved toward its target by at most du_max·T_s per cycle (rad)."""
+
+    def __init__(self, du_max: FloatArray) -> None:
+        self._du_max = du_max
+        self.out = np.zeros(du_max.size)  #: the last output, ``(n_joints,)`` rad
+        self._change = np.zeros(du_max.size)
+        self._zeros = np.zeros(du_max.size)
+        self._t_s = math.nan  # T_s (s) for which _hi, _lo hold the bounds of a change
+        self._hi = np.zeros(du_max.size)
+        self._lo = np.zeros(du_max.size)
+
+    def toward(self, target: FloatArray | None, t_s: float) -> FloatArray:
+        """One cycle of T_s (s) toward ``target`` ``(n_joints,)`` rad (None: 0); a copy."""
+        if t_s != self._t_s:
+            self._t_s = t_s
+            np.multiply(self._du_max, max(t_s, 0.0), out=self._hi)
+            np.negative(self._hi, out=self._lo)
+        out, change = self.out, self._change
+        np.subtract(self._zeros if target is None else target, out, out=change)
+        _clip_into(change, self._lo, self._hi, change)
+        out += change
+        return out.copy()
 
 
 def batch_trial(config: IlcConfig, alpha_prev: ArrayLike, u_prev: ArrayLike, lam: ArrayLike,
@@ -384,8 +523,8 @@ def batch_trial(config: IlcConfig, alpha_prev: ArrayLike, u_prev: ArrayLike, lam
     l_prev: int | None = None
     for k in range(lam_a.size):
         l_k = cfg.index(float(lam_a[k]))
-        idx, wts = _crossed(cfg, l_prev, float(lam_a[k - 1]) if k else 0.0, l_k, float(lam_a[k]))
-        for li, w in zip(idx, wts, strict=True):
+        for li, w in _crossed(cfg, l_prev, float(lam_a[k - 1]) if k else 0.0, l_k,
+                              float(lam_a[k])):
             if not seen[li]:
                 seen[li] = True
                 rows.append(li)

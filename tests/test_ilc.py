@@ -11,6 +11,7 @@ import pytest
 from drivers.errors import ConfigError
 from hil.ilc import IlcConfig, PathIlc, batch_trial, filter_table
 from hil.ilc_table import load_table, save_table
+from tools.ilc_baseline import BaselineIlc
 
 TS = 1e-3
 
@@ -174,6 +175,21 @@ def test_invalid_estimate_learns_nothing_for_its_intervals() -> None:
     assert np.abs(ilc.u).max() < 2e-3
 
 
+def test_non_finite_error_learns_nothing_even_if_flagged_valid() -> None:
+    cfg = IlcConfig(n_intervals=1000, n_joints=2, n_q=5, closed=False, u_max=math.inf)
+    ilc = PathIlc(cfg)
+    ilc.set_tables(np.zeros((1000, 2)), np.full((1000, 2), 3e-4))
+    ilc.step(0.1000, 0.1, [1e-3, 1e-3], [0.0, 0.0], True, TS)  # l = 100
+    for lam, e, ed in ((0.1011, [math.nan, 0.0], [0.0, 0.0]),  # l = 101
+                       (0.1021, [0.0, 0.0], [0.0, math.inf]),  # l = 102
+                       (0.1031, [-math.inf, 0.0], [0.0, 0.0])):  # l = 103
+        ilc.step(lam, 0.1, e, ed, True, TS)
+    np.testing.assert_array_equal(ilc.alpha[101:104], 3e-4)
+    assert np.isfinite(ilc.alpha).all() and np.isfinite(ilc.u).all()
+    ilc.step(0.1045, 0.1, [2e-3, 0.0], [0.0, 0.0], True, TS)  # l = 104, after invalid: no blend
+    np.testing.assert_allclose(ilc.alpha[104], [3e-4 + 2e-3, 3e-4], rtol=1e-14)
+
+
 def test_partial_trial_learns_only_what_was_measured() -> None:
     cfg = IlcConfig(n_joints=1, closed=False, u_max=math.inf)
     lam = lam_samples(0.1, 0.2, 0.5)
@@ -239,6 +255,57 @@ def test_online_equals_batch_on_the_same_recorded_trial(closed: bool) -> None:
         np.testing.assert_allclose(ilc.u, u_b, rtol=0, atol=1e-12)
         tables.append(ilc.u.copy())
     assert np.abs(tables[1] - tables[0]).max() > 1e-5  # the second trial learned
+
+
+def test_seam_entries_are_finished_in_the_cycle_that_updates_n_minus_1() -> None:
+    """The entries across the seam keep last trial's values until index N − 1 is updated, then
+    equal (19) of the whole table, trial after trial (their running sums do not drift), also
+    after the tables are loaded mid-session."""
+    cfg = IlcConfig(n_intervals=1_000, n_joints=2, u_max=1.5e-3)
+    seam = cfg.seam()
+    rng = np.random.default_rng(3)
+    lam_dot = 1.0 / (cfg.n_intervals * TS)  # one interval a cycle: N − 1 and 0 in two cycles
+    lam_u = (np.arange(5_500) + 0.3) / cfg.n_intervals  # λ unwrapped
+    lam = lam_u % 1.0
+    updates_last = np.floor(lam_u * cfg.n_intervals + 0.5) % cfg.n_intervals == 999
+    e = smooth_error(lam, 2) + rng.normal(0, 1e-4, (lam.size, 2))
+    ed = rng.normal(0, 1e-2, (lam.size, 2))
+    ilc = PathIlc(cfg)
+    finished = 0
+    for k in range(lam.size):
+        if k == lam.size // 2:  # a table loaded between two cycles
+            ilc.set_tables(rng.normal(0, 1e-3, (1_000, 2)), ilc.u)
+        before = ilc.u[seam].copy()
+        ilc.step(float(lam[k]), lam_dot, e[k], ed[k], True, TS)
+        if updates_last[k]:
+            finished += 1
+            np.testing.assert_allclose(ilc.u[seam], filter_table(cfg, ilc.alpha)[seam],
+                                       rtol=0, atol=1e-16)
+        else:
+            np.testing.assert_array_equal(ilc.u[seam], before)
+    assert finished == 5
+
+
+def test_baseline_transcription_gives_the_same_tables_and_outputs() -> None:
+    """tools/ilc_baseline.py (the benchmark's baseline, written from the paper) and PathIlc on
+    one random recording: jittery speed, invalid and non-finite samples, a lead, bound u."""
+    for closed in (True, False):
+        cfg = IlcConfig(n_intervals=1_000, n_joints=3, n_q=12, closed=closed, kd=[0.01, 0.03, 0],
+                        t_d=0.02, u_max=1e-3, du_max=0.2)
+        rng = np.random.default_rng(11)
+        lam = np.cumsum(rng.uniform(0.0, 2.4, 2_200)) / cfg.n_intervals  # 0–2.4 intervals a cycle
+        lam = lam % 1.0 if closed else np.minimum(lam, 1.0)
+        e = smooth_error(lam, 3) + rng.normal(0, 1e-4, (lam.size, 3))
+        ed = rng.normal(0, 1e-2, (lam.size, 3))
+        e[rng.random(lam.size) < 0.01, 1] = math.nan
+        valid = rng.random(lam.size) > 0.05
+        ilc, base = PathIlc(cfg), BaselineIlc(cfg)
+        for k in range(lam.size):
+            args = (float(lam[k]), 1.2, e[k], ed[k], bool(valid[k]), TS)
+            np.testing.assert_allclose(ilc.step(*args), base.step(*args), rtol=0, atol=1e-15)
+        assert ilc.updates > 2 * cfg.n_intervals if closed else ilc.visited.all()
+        np.testing.assert_allclose(ilc.alpha, base.alpha, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(ilc.u, base.u, rtol=0, atol=1e-15)
 
 
 # -- convergence on a toy repetitive plant ---------------------------------------------------------
