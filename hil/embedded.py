@@ -143,6 +143,8 @@ class EmbeddedRig(Rig):
         self._tracker_config = tracker
         placement = tracker.placement if tracker is not None else None
         self._placement = None if placement is None or placement.is_identity else placement
+        #: tracker ← base of the placement (R, t), for the truth of every cycle
+        self._to_tracker = self._placement.tracker_from_base() if self._placement else None
         self._listen, self._send_to = listen, send_to
         self._lockstep = not realtime
         self._source: UdpTrackerSource | None = None
@@ -251,9 +253,10 @@ class EmbeddedRig(Rig):
         if robot is None:
             return None
         pose = robot.tcp_truth()
-        if self._placement is None:
+        if self._to_tracker is None:
             return TcpPose(pose.position, pose.rotation)
-        return TcpPose(*self._placement.pose_in_tracker(pose.position, pose.rotation))
+        r, t = self._to_tracker
+        return TcpPose(r @ pose.position + t, r @ pose.rotation)
 
     def attachments(self) -> Mapping[str, tuple[str, bytes]]:
         if self.plant in PLANTS:

@@ -77,6 +77,9 @@ class Supervisor:
     _tracker_reported: bool = False
     _drops: dict[str, int] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        self._lower, self._upper = self.lower.tolist(), self.upper.tolist()
+
     def note(self, time_s: float, kind: str, text: str) -> None:
         event = Event(time_s, kind, text)
         self.events.append(event)
@@ -128,7 +131,13 @@ class Supervisor:
         """Following error and joint limits (rad)."""
         err = np.abs(q_ref - q)
         m = self.limits.limit_margin
-        over = np.flatnonzero(err > np.asarray(self.limits.following_error))
+        following = self.limits.following_error
+        # the common case, every joint well inside, in one pass of plain floats
+        if all(e <= f for e, f in zip(err.tolist(), following, strict=True)) \
+                and all(lo - m <= v <= hi + m for v, lo, hi in zip(
+                    q.tolist(), self._lower, self._upper, strict=True)):
+            return
+        over = np.flatnonzero(err > np.asarray(following))
         out = np.flatnonzero((q < self.lower - m) | (q > self.upper + m))
         if over.size:
             j = int(over[0])

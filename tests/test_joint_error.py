@@ -72,3 +72,19 @@ def test_without_a_valid_estimate_every_axis_comes_from_the_encoders(
     np.testing.assert_array_equal(e_q, q_r - q)
     np.testing.assert_array_equal(q_r, before[0])  # the inputs are not written
     np.testing.assert_array_equal(q, before[1])
+
+
+def test_the_3x3_solve_is_numpys_to_rounding_and_refuses_a_singular_matrix() -> None:
+    from hil.joint_error import solve3
+
+    rng = np.random.default_rng(11)
+    for _ in range(2000):
+        a, b = rng.normal(size=(3, 3)), rng.normal(size=3)
+        x = np.linalg.solve(a, b)
+        bound = 1e-14 * np.linalg.cond(a) * max(1.0, float(np.abs(x).max()))
+        assert np.abs(np.asarray(solve3(a, b)) - x).max() <= bound
+    singular = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]])
+    with pytest.raises(np.linalg.LinAlgError):
+        solve3(singular, np.ones(3))
+    with pytest.raises(np.linalg.LinAlgError):
+        solve3(np.full((3, 3), np.nan), np.ones(3))
