@@ -76,7 +76,9 @@ def timing_line(result: SessionResult) -> str:
     assert t is not None, "a lock-step session has no cycle timing"
     cycles = max(int(t["cycles"]), 1)
     return (f"cycle timing: work median {t['work_median_us']:.0f} µs, p99 "
-            f"{t['work_p99_us']:.0f} µs, max {t['work_max_us']:.0f} µs; wake-up late median "
+            f"{t['work_p99_us']:.0f} µs, max {t['work_max_us']:.0f} µs; waiting for the "
+            f"TPDOs median {t['wait_median_us']:.0f} µs, p99 {t['wait_p99_us']:.0f} µs; "
+            f"wake-up late median "
             f"{t['late_median_us']:.0f} µs, p99 {t['late_p99_us']:.0f} µs, max "
             f"{t['late_max_us']:.0f} µs; {result.overruns} overruns "
             f"({100 * result.overruns / cycles:.2f} % of {cycles} cycles); TPDOs late "

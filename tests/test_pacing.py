@@ -89,3 +89,19 @@ def test_an_overrun_skips_the_lost_cycles_and_the_next_starts_late_by_what_is_le
     # the second cycle began 0.6 ms after the deadline of 2 ms it stands for
     assert clock.timing.max_late_ns == pytest.approx(600_000, abs=1_000)
     assert clock.timing.max_work_ns == pytest.approx(2_600_000, abs=1_000)
+
+
+def test_the_wait_for_the_cabinet_is_kept_apart_from_the_work(scripted: ScriptedTime) -> None:
+    clock = PacedClock(MS)
+    scripted.now += 100_000  # computing
+    clock.waited(500_000)  # then blocked on the TPDOs (the master says so)
+    scripted.now += 500_000
+    scripted.now += 50_000
+    clock.wait_next()
+    s = clock.timing.summary()
+    assert clock.timing.max_wait_ns == 500_000
+    assert clock.timing.max_work_ns == pytest.approx(150_000, abs=1_000)
+    assert s["wait_max_us"] == 500.0 and s["work_max_us"] == pytest.approx(150, abs=1)
+    scripted.now += 80_000
+    clock.wait_next()  # the next cycle waited for nothing: its wait starts again at 0
+    assert np.flatnonzero(clock.timing.wait).tolist() == [0, 500]

@@ -11,8 +11,10 @@ In a network namespace of its own (only loopback, multicast routed over it), the
 tracker with ``hil tracker register --external`` (six poses near home), and runs ``hil run
 --external --realtime`` for trials adding up to ``--seconds``. It prints what the session's
 paced clock measured (``drivers.canopen.pacing.CycleTiming``, the ``cycle timing`` line of
-``hil run``): the controller's work per cycle and the wake-up lateness (median, p99, max), the
-cycles late (overruns), the TPDOs late and missing, and the controller process's CPU share.
+``hil run``): the controller's own work per cycle (from its wake-up to its next wait, less the
+time it waited for the TPDOs), that wait (the cabinet's answer to SYNC over the link), the
+wake-up lateness, the cycles late (overruns), the TPDOs late and missing, and the controller
+process's CPU share.
 It is a benchmark, not a test: the machine is shared, so compare runs of one sitting.
 
 Goals (issue 17): controller work median ≤ 150 µs and p99 ≤ 300 µs; ≤ 0.1 % of cycles late and
@@ -45,7 +47,8 @@ poses = [[-21, 23, -63, -26, 25, 27], [-14, 29, -57, -21, 26, 35], [-1, 34, -69,
 """
 TIMING = re.compile(
     r"cycle timing: work median (?P<work_median>\d+) µs, p99 (?P<work_p99>\d+) µs, max "
-    r"(?P<work_max>\d+) µs; wake-up late median (?P<late_median>\d+) µs, p99 (?P<late_p99>\d+) "
+    r"(?P<work_max>\d+) µs; waiting for the TPDOs median (?P<wait_median>\d+) µs, p99 "
+    r"(?P<wait_p99>\d+) µs; wake-up late median (?P<late_median>\d+) µs, p99 (?P<late_p99>\d+) "
     r"µs, max (?P<late_max>\d+) µs; (?P<overruns>\d+) overruns \((?P<share>[0-9.]+) % of "
     r"(?P<cycles>\d+) cycles\); TPDOs late (?P<late_tpdos>\d+), missing (?P<missing>\d+); CPU "
     r"(?P<cpu>[0-9.]+) s of (?P<wall>[0-9.]+) s wall \((?P<cpu_share>\d+) %\)")
@@ -133,6 +136,8 @@ def main() -> None:
     print(f"{'':28s}{'median':>8s}{'p99':>8s}{'max':>9s}")
     print(f"{'controller work (µs)':28s}{f['work_median']:>8s}{f['work_p99']:>8s}"
           f"{f['work_max']:>9s}")
+    print(f"{'waiting for the TPDOs (µs)':28s}{f['wait_median']:>8s}{f['wait_p99']:>8s}"
+          f"{'':>9s}")
     print(f"{'wake-up lateness (µs)':28s}{f['late_median']:>8s}{f['late_p99']:>8s}"
           f"{f['late_max']:>9s}")
     print(f"cycles late: {f['overruns']} of {f['cycles']} ({f['share']} %); TPDOs late "

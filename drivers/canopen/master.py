@@ -16,6 +16,7 @@ One cycle, as in the timing contract::
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -324,7 +325,9 @@ class Master:
         """Receive this cycle's TPDOs, tick the drive proxies, check heartbeats and node
         guarding."""
         assert self.exchange is not None and self.network is not None
+        started = time.monotonic_ns()
         status = self.exchange.collect(self.cabinet.timeouts.tpdo)
+        self.clock.waited(time.monotonic_ns() - started)
         ex, net = self.exchange, self.network
         statuswords = ex.inputs[STATUSWORD]
         controlwords = ex.outputs[CONTROLWORD]

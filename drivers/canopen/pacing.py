@@ -18,24 +18,31 @@ BIN_NS, BINS = 1_000, 50_000
 
 
 class CycleTiming:
-    """Histograms of the cycles' work and wake-up lateness, 1 µs bins (no allocation per
-    cycle). Work: from a cycle's wake-up to its next wait (what the controller spent). Late:
-    from a deadline to the wake-up after it (the OS's share)."""
+    """Histograms of the cycles' work, bus wait and wake-up lateness, 1 µs bins (no allocation
+    per cycle). Work: from a cycle's wake-up to its next wait, less the time it waited for the
+    cabinet's frames (what the controller itself spent). Bus wait: the time it waited for
+    them (the drives' answer to SYNC, the link). Late: from a deadline to the wake-up after it
+    (the OS's share)."""
 
     def __init__(self) -> None:
         self.work = np.zeros(BINS, dtype=np.int64)
+        self.wait = np.zeros(BINS, dtype=np.int64)
         self.late = np.zeros(BINS, dtype=np.int64)
         self.cycles = 0
         self.max_work_ns = 0
+        self.max_wait_ns = 0
         self.max_late_ns = 0
 
-    def add(self, work_ns: int, late_ns: int) -> None:
-        """One cycle's work and the lateness of the wake-up before it (ns)."""
-        self.work[min(work_ns // BIN_NS, BINS - 1)] += 1
+    def add(self, work_ns: int, late_ns: int, wait_ns: int = 0) -> None:
+        """One cycle's work and bus wait, and the lateness of the wake-up before it (ns)."""
+        self.work[min(max(work_ns, 0) // BIN_NS, BINS - 1)] += 1
+        self.wait[min(wait_ns // BIN_NS, BINS - 1)] += 1
         self.late[min(max(late_ns, 0) // BIN_NS, BINS - 1)] += 1
         self.cycles += 1
         if work_ns > self.max_work_ns:
             self.max_work_ns = work_ns
+        if wait_ns > self.max_wait_ns:
+            self.max_wait_ns = wait_ns
         if late_ns > self.max_late_ns:
             self.max_late_ns = late_ns
 
@@ -50,9 +57,11 @@ class CycleTiming:
         return (k + 1) * BIN_NS / 1e3
 
     def summary(self) -> dict[str, float]:
-        """Median, p99, p99.9 and max of the work and the lateness (µs), and the cycles."""
+        """Median, p99, p99.9 and max of the work, the bus wait and the lateness (µs), and the
+        cycles."""
         out: dict[str, float] = {"cycles": float(self.cycles)}
         for name, histogram, largest in (("work", self.work, self.max_work_ns),
+                                         ("wait", self.wait, self.max_wait_ns),
                                          ("late", self.late, self.max_late_ns)):
             for label, q in (("median", 0.5), ("p99", 0.99), ("p999", 0.999)):
                 out[f"{name}_{label}_us"] = self.quantile_us(histogram, q)
@@ -76,6 +85,9 @@ class LockstepClock:
     def wait_next(self) -> None:
         self.cycle += 1
 
+    def waited(self, ns: int) -> None:
+        """Time spent waiting for the cabinet's frames (not timed in lock-step)."""
+
 
 class PacedClock:
     """Wall time (monotonic), with absolute deadlines one period apart."""
@@ -90,16 +102,22 @@ class PacedClock:
         self.timing = CycleTiming()
         self._woke = self._t0  # when the cycle under way began
         self._late = 0  # how late that wake-up was (ns)
+        self._waited = 0  # how long it has waited for the cabinet's frames so far (ns)
 
     def now_ns(self) -> int:
         return time.monotonic_ns() - self._t0
+
+    def waited(self, ns: int) -> None:
+        """The cycle under way waited ``ns`` for the cabinet's frames (its TPDOs)."""
+        self._waited += ns
 
     def wait_next(self) -> None:
         """Sleep until the next cycle's deadline; a deadline already passed is an overrun."""
         self.cycle += 1
         deadline = self._t0 + self.cycle * self.period_ns
         now = time.monotonic_ns()
-        self.timing.add(now - self._woke, self._late)
+        self.timing.add(now - self._woke - self._waited, self._late, self._waited)
+        self._waited = 0
         if now > deadline:
             self.overruns += 1
             missed = (now - deadline) // self.period_ns
