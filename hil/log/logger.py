@@ -1,6 +1,7 @@
-"""The session logger: the control cycle fills records, a logger process writes the MCAP file.
+"""The session logger: the control cycle fills ring slots, a logger process writes the MCAP file.
 
-Per cycle the session fills a record in a shared-memory ring (``hil/log/ring.py``) in place;
+Per cycle the session copies its values into a slot of a shared-memory ring (``hil/log/ring.py``,
+the slot: ``hil/log/cycle_slot.py``), or fills a record there in place (:meth:`SessionLog.claim`);
 sparse things (trials, events, metadata, attachments) go as frames over the logger's stdin; the
 logger (``python -m hil.log.writer``) drains both and writes one MCAP file. Log times are the
 controller's clock (the master's cycle clock, ns) for every topic.
@@ -25,16 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from drivers.errors import ConfigError
-from hil.log.records import CYCLE, TRACKER_RAW, cdr, struct_format
+from hil.log.cycle_slot import SLOT
+from hil.log.records import TRACKER_RAW, cdr, struct_format
 from hil.log.ring import Ring
 
-#: What one ring slot holds: the cycle record, the true TCP position (m) and rotation matrix
-#: (row-major; the logger makes the quaternion of /sim/tcp_truth), and whether they are set.
-SLOT = np.dtype({"names": ["cycle", "truth_position", "truth_rotation", "has_truth"],
-                 "formats": [CYCLE.dtype, ("<f8", (3,)), ("<f8", (9,)), "u1"],
-                 "offsets": [0, CYCLE.dtype.itemsize, CYCLE.dtype.itemsize + 24,
-                             CYCLE.dtype.itemsize + 96],
-                 "itemsize": CYCLE.dtype.itemsize + 104})
 #: The tracker samples' ring: one ``/tracker/raw`` record per slot.
 TRACKER_SLOT = TRACKER_RAW.dtype
 _TRACKER_PACKER = struct.Struct("<" + struct_format(TRACKER_RAW))
@@ -86,31 +81,21 @@ class SessionLog:
 
     # -- per cycle ---------------------------------------------------------------------------
     def claim(self) -> np.ndarray | None:
-        """The slot to fill this cycle (``slot["cycle"]``, ``slot["truth_position"]``,
-        ``slot["truth_rotation"]``, ``slot["has_truth"]``), or None if the ring is full
-        (counted)."""
+        """The slot to fill this cycle (``slot["cycle"]``, the record as it is written,
+        ``slot["truth_position"]``, ``slot["truth_rotation"]``, ``slot["has_truth"]``), or None
+        if the ring is full (counted). The control cycle's recorder fills slots its own way
+        (``hil.log.session_log.CycleRecorder``, through :attr:`cycle_ring`)."""
         slot = self._ring.claim()
         if slot is not None:
             slot["cycle"]["dropped"] = self._ring.dropped
+            slot["encode"] = 0
         self._slot = slot
         return slot
 
-    def slot_views(self, offset: int, count: int) -> tuple[memoryview, int, np.ndarray]:
-        """(the ring's buffer, the byte offset of slot 0 in it, a (capacity, count) float64
-        view of every slot's bytes from ``offset`` on): to write a record's float fields with
-        one numpy call and the rest with ``struct.pack_into``."""
-        ring = self._ring
-        base = ring.slot_offset(0)
-        view = np.ndarray((ring.capacity, count), "<f8", ring.buffer, base + offset,
-                          (SLOT.itemsize, 8))
-        return ring.buffer, base, view
-
-    def claim_slot(self) -> int | None:
-        """Index of the next free slot (None: full, counted); fill it, then :meth:`publish`."""
-        return self._ring.claim_index()
-
-    def publish(self) -> None:
-        self._ring.publish()
+    @property
+    def cycle_ring(self) -> Ring:
+        """The ring of cycle slots (``hil/log/cycle_slot.py``), for the cycle's recorder."""
+        return self._ring
 
     def tracker_sample(self, t_device: int, t_arrival: int, sender_id: int, sequence: int,
                        position: Sequence[float], sigma: Sequence[float], status: int) -> bool:

@@ -4,8 +4,9 @@ Each message type is a flat list of fields (name, ROS 2 primitive type, array le
 From that one list come the ``ros2msg`` schema text that Foxglove and ``mcap_ros2`` decode, and a
 numpy structured dtype whose bytes ARE the message's CDR body (little endian, every primitive
 aligned to its size from the start of the body, fixed-size arrays without a length; XCDR1 as
-ROS 2 writes it). The control cycle fills a record of that dtype in place; the logger process
-prepends the 4-byte encapsulation header and writes it: no encoding on the control thread.
+ROS 2 writes it). The logger process makes records of that dtype of what the control cycle
+copied into its ring (``hil/log/cycle_slot.py``), prepends the 4-byte encapsulation header and
+writes them: no encoding on the control thread.
 
 Field names are the session-log contract (README, "Session logs"): add fields at the end.
 Units are SI: s, rad, rad/s, m, N·m.
@@ -17,6 +18,7 @@ import json
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -64,7 +66,7 @@ class MessageType:
         return {fields[f.name][1] + np.dtype(_NUMPY[f.type]).itemsize * f.count
                 for f in self.fields[start - 1:]}
 
-    @property
+    @cached_property
     def dtype(self) -> np.dtype:
         """numpy dtype laid out as the CDR body (offsets aligned as CDR aligns them)."""
         names, formats, offsets = [], [], []

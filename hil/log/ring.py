@@ -15,7 +15,8 @@ from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
-_WRITTEN, _READ, _DROPPED, _CLOSED = range(4)
+#: Indexes of the header's counters (:attr:`Ring.counters`).
+WRITTEN, READ, DROPPED, CLOSED = range(4)
 _HEADER = 4 * 8
 
 
@@ -47,6 +48,8 @@ class Ring:
         ring = cls(shared_memory.SharedMemory(create=True, size=size), dtype, capacity, True)
         for i in range(4):
             ring._head[i] = 0
+        # every page written now, not on the cycle that first reaches it (a page fault there)
+        ring._raw[:] = 0
         return ring
 
     @classmethod
@@ -75,11 +78,19 @@ class Ring:
     def claim_index(self) -> int | None:
         """Like :meth:`claim`, the slot's index (see :meth:`slot_offset`)."""
         head = self._head
-        written = head[_WRITTEN]
-        if written - head[_READ] >= self.capacity:
-            head[_DROPPED] += 1
+        written = head[WRITTEN]
+        if written - head[READ] >= self.capacity:
+            head[DROPPED] += 1
             return None
         return written % self.capacity
+
+    @property
+    def counters(self) -> memoryview:
+        """The header's counters (uint64, by :data:`WRITTEN`, :data:`READ`, :data:`DROPPED`,
+        :data:`CLOSED`), for a producer that claims and publishes in line, as
+        :meth:`claim_index` and :meth:`publish` do (the cycle's recorder: a method call is one
+        more cold start on the cycle)."""
+        return self._head
 
     def slot_offset(self, index: int) -> int:
         """Byte offset of slot ``index`` in :attr:`buffer`."""
@@ -94,35 +105,35 @@ class Ring:
 
     def publish(self) -> None:
         """Make the claimed slot visible to the consumer."""
-        self._head[_WRITTEN] += 1
+        self._head[WRITTEN] += 1
 
     def close(self) -> None:
         """No more records (the consumer drains what is left and stops)."""
-        self._head[_CLOSED] = 1
+        self._head[CLOSED] = 1
 
     @property
     def dropped(self) -> int:
-        return self._head[_DROPPED]
+        return self._head[DROPPED]
 
     @property
     def backlog(self) -> int:
         """Records published and not yet taken."""
-        return self._head[_WRITTEN] - self._head[_READ]
+        return self._head[WRITTEN] - self._head[READ]
 
     @property
     def closed(self) -> bool:
-        return bool(self._head[_CLOSED])
+        return bool(self._head[CLOSED])
 
     # -- consumer ------------------------------------------------------------------------------
     def take(self, limit: int | None = None) -> np.ndarray:
         """Copies of the published records not yet taken (oldest first), at most ``limit``."""
-        read, written = self._head[_READ], self._head[_WRITTEN]
+        read, written = self._head[READ], self._head[WRITTEN]
         n = written - read if limit is None else min(written - read, limit)
         if n <= 0:
             return np.zeros(0, self.dtype)
         idx = (read + np.arange(n)) % self.capacity
         out = self._raw[idx].view(self.dtype).reshape(n)  # fancy indexing copies
-        self._head[_READ] = read + n
+        self._head[READ] = read + n
         return out
 
     def release(self) -> None:

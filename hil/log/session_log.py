@@ -6,18 +6,20 @@ from __future__ import annotations
 import hashlib
 import math
 import platform
-import struct
 import subprocess
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from importlib import metadata as importlib_metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from hil.cycle_record import CycleRecord
-from hil.log.logger import SLOT, SessionLog
-from hil.log.records import CYCLE, TRIAL
+from hil.cycle_record import CycleRecord, TcpPose
+from hil.log.cycle_slot import COPIED, SCALARS, SCALARS_AT, SLOT, VALUES_AT
+from hil.log.logger import SessionLog
+from hil.log.records import TRIAL
+from hil.log.ring import DROPPED, READ, WRITTEN
 from hil.metrics import TrialResult
 
 
@@ -58,57 +60,75 @@ def describe_session(log: SessionLog, fields: Mapping[str, str],
 
 
 class CycleRecorder:
-    """Writes one ``/hil/cycle`` record (and the truth) per cycle straight into the log's ring:
-    the 47 float fields (λ … e, contiguous in the record) and the truth (position, rotation
-    matrix) with one numpy call each into views of the slots, the integers and flags with two
-    ``struct.pack_into``: a handful of steps, since each one costs a cold start in a paced
-    cycle."""
-
-    _FLOATS = ("lam", "e")  # the first and last of the contiguous float64 fields
+    """Copies one cycle's values (and the truth) per cycle into the log's ring: the float64
+    arrays by memoryview slice assignments, the integers and flags with one
+    ``struct.pack_into``; the logger makes the ``/hil/cycle`` record of them
+    (``hil/log/cycle_slot.py``). Each step costs a cold start in a paced cycle, so the cycle
+    takes as few and as small ones as it can: docs/log-nothing-written-on-the-cycle.md."""
 
     def __init__(self, log: SessionLog, n_intervals: int) -> None:
+        """``n_intervals``: N of the path (≥ 1), for l_k = round(λ·N)."""
+        if n_intervals < 1:
+            raise ValueError(f"n_intervals is {n_intervals}, it must be at least 1")
         self.log = log
         self.n = n_intervals
-        fields = CYCLE.dtype.fields
-        assert fields is not None and SLOT.fields is not None
-        first, last = (fields[name][1] for name in self._FLOATS)
-        self._buffer, self._ring_header, self._floats = log.slot_views(
-            first, (last - first) // 8 + 3)
-        self._head = struct.Struct("<QdiI")  # cycle, t, trial, path_index
-        # flags, the alignment byte (written, so that a log is the same bytes every time),
-        # overruns, missing, dropped
-        self._tail = struct.Struct("<???BIII")
-        self._tail_at = fields["tracker_valid"][1]
-        _, _, self._truth = log.slot_views(SLOT.fields["truth_position"][1], 12)
-        self._has_truth_at = SLOT.fields["has_truth"][1]
+        ring = log.cycle_ring
+        self._counters, self._capacity = ring.counters, ring.capacity
+        self._buffer = ring.buffer
+        base = ring.slot_offset(0)
+        self._scalars_at = base + SCALARS_AT
+        self._size = SLOT.itemsize
+        # every slot as float64 (slot k's values from _at + k * _stride on), as a memoryview:
+        # a slice assignment to it is a copy with the source's format checked. Through a numpy
+        # view of the block, so that it holds no export of the block (which would keep the
+        # ring from closing). Any: numpy's stubs do not say an ndarray is a Buffer (it is).
+        assert VALUES_AT % 8 == 0 and SLOT.itemsize % 8 == 0 and COPIED == 54
+        self._stride = SLOT.itemsize // 8
+        self._floats: Any = np.ndarray((ring.capacity * self._stride,), "<f8", self._buffer,
+                                       base).data
+        self._at = VALUES_AT // 8
+        # the same as numpy views: the values and the truth's position, and its rotation
+        self._rows = np.ndarray((ring.capacity, COPIED - 9), "<f8", self._buffer,
+                                base + VALUES_AT, (SLOT.itemsize, 8))
+        self._rotations = np.ndarray((ring.capacity, 3, 3), "<f8", self._buffer,
+                                     base + VALUES_AT + 8 * (COPIED - 9), (SLOT.itemsize, 24, 8))
+        self._pack = SCALARS.pack_into
         self._nan3 = np.full(3, math.nan)
-        self._scalars = np.zeros(2)
+        self._no_truth = TcpPose(np.zeros(3), np.zeros((3, 3)))
 
     def cycle(self, record: CycleRecord) -> None:
-        """One cycle's record (and its truth, if it has one)."""
-        log = self.log
-        k = log.claim_slot()
-        if k is None:
+        """One cycle's record (and its truth, if it has one); none if the ring is full (then
+        counted in the ring's ``dropped``)."""
+        counters = self._counters  # claimed as Ring.claim_index claims, published as it does
+        written = counters[WRITTEN]
+        if written - counters[READ] >= self._capacity:
+            counters[DROPPED] += 1
             return
-        base = k * SLOT.itemsize + self._ring_header
-        buf = self._buffer
-        scalars = self._scalars
-        scalars[0], scalars[1] = record.lam, record.lam_dot
-        x_r = record.x_r
-        xs = self._nan3 if record.x is None else record.x
-        np.concatenate((scalars, record.q_r, record.q, record.qd, record.command, record.u,
-                        record.e_q, x_r, xs, x_r - xs), out=self._floats[k])
-        self._head.pack_into(buf, base, record.cycle, record.time_ns * 1e-9, record.trial,
-                             int(record.lam * self.n + 0.5) % self.n)
-        self._tail.pack_into(buf, base + self._tail_at, record.x is not None, record.learning,
-                             record.output, 0, record.overruns, record.missing, log.dropped)
-        truth = record.truth
-        if truth is None:
-            buf[base + self._has_truth_at] = 0
-        else:  # the logger turns the matrix into the quaternion
-            np.concatenate((truth.position, truth.rotation.reshape(9)), out=self._truth[k])
-            buf[base + self._has_truth_at] = 1
-        log.publish()
+        k = written % self._capacity
+        x, truth = record.x, record.truth
+        if x is None:
+            x = self._nan3
+        pose = self._no_truth if truth is None else truth
+        f, at = self._floats, self._at + k * self._stride
+        try:  # float64 arrays (VALUES, the truth's position): a copy each, the format checked
+            f[at:at + 6] = record.q_r
+            f[at + 6:at + 12] = record.q
+            f[at + 12:at + 18] = record.qd
+            f[at + 18:at + 24] = record.command
+            f[at + 24:at + 30] = record.u
+            f[at + 30:at + 36] = record.e_q
+            f[at + 36:at + 39] = record.x_r
+            f[at + 39:at + 42] = x
+            f[at + 42:at + 45] = pose.position
+        except (TypeError, ValueError):  # another dtype or shape: numpy converts (or refuses)
+            np.concatenate((record.q_r, record.q, record.qd, record.command, record.u,
+                            record.e_q, record.x_r, x, pose.position), out=self._rows[k])
+        self._rotations[k] = pose.rotation  # (3, 3): numpy's copy, no reshape to make
+        self._pack(self._buffer, self._scalars_at + k * self._size, truth is not None, True,
+                   record.x is not None, record.learning, record.output, record.cycle,
+                   record.time_ns, record.lam, record.lam_dot, record.trial, self.n,
+                   record.overruns, record.missing, counters[DROPPED])
+        counters[WRITTEN] = written + 1
 
 
 def trial_record(res: TrialResult) -> np.ndarray:

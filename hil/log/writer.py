@@ -21,9 +21,11 @@ from typing import Any, BinaryIO
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from hil.log.cycle_slot import SLOT, cycle_records
 from hil.log.live import ChannelSpec, LiveView
-from hil.log.logger import SLOT, TRACKER_SLOT
+from hil.log.logger import TRACKER_SLOT
 from hil.log.records import (
+    CDR_HEADER,
     CYCLE,
     DRIVE_STATUS_SCHEMA,
     LOG_SCHEMA,
@@ -42,6 +44,12 @@ _EOF = {"kind": "eof"}
 #: estimate and (simulated sessions) the true TCP with its orientation.
 VIZ_TOPICS = ("/viz/reference", "/viz/measured", "/viz/truth")
 VIZ_EVERY = 10
+#: The logger drains the rings every POLL_S (s), at most BATCH records of each at a time: ~20
+#: cycles a batch, so that it wakes 50 times a second, not once every cycle or two.
+POLL_S = 0.02
+BATCH = 4096
+#: How long the logger waits at its end for stdin to end (s).
+READER_JOIN_S = 5.0
 
 
 def read_frames(stream: BinaryIO, out: queue.SimpleQueue[tuple[dict[str, Any], bytes]]) -> None:
@@ -82,7 +90,6 @@ class _Log:
             self.channels[topic] = self.writer.register_channel(topic, encoding, schemas[name])
         self.live = live
         self.sequence = dict.fromkeys(self.channels, 0)
-        self._truth = np.zeros((), TCP_TRUTH.dtype)
         self.messages: dict[str, int] = {}
 
     def add(self, topic: str, data: bytes, time_ns: int) -> None:
@@ -94,23 +101,46 @@ class _Log:
             self.live.log(topic, data, time_ns)
 
     def slots(self, slots: np.ndarray) -> None:
-        for slot in slots:
-            rec = slot["cycle"]
-            t_ns = round(float(rec["t"]) * 1e9)
-            self.add("/hil/cycle", cdr(rec), t_ns)
-            truth = None
-            if slot["has_truth"]:
-                truth = self._truth
-                truth["cycle"], truth["position"] = rec["cycle"], slot["truth_position"]
-                truth["orientation"] = quaternion_wxyz(slot["truth_rotation"].reshape(3, 3))
-                self.add("/sim/tcp_truth", cdr(truth), t_ns)
-            if int(rec["cycle"]) % VIZ_EVERY == 0:  # the 3D view, at 100 Hz
-                self.add("/viz/reference", pose_json(t_ns, rec["x_r"]), t_ns)
-                if rec["tracker_valid"]:
-                    self.add("/viz/measured", pose_json(t_ns, rec["x"]), t_ns)
-                if truth is not None:
-                    self.add("/viz/truth", pose_json(t_ns, truth["position"],
-                                                     truth["orientation"]), t_ns)
+        """The messages of cycle slots (n,) ``SLOT``, per cycle in this order: /hil/cycle,
+        /sim/tcp_truth, and every VIZ_EVERY-th cycle the 3D view's poses."""
+        if slots.size == 0:
+            return
+        records = cycle_records(slots)
+        size = CYCLE.dtype.itemsize
+        bodies = records.tobytes()
+        has_truth = slots["has_truth"] != 0
+        truths = self._truths(records[has_truth], slots[has_truth])
+        truth_size = TCP_TRUTH.dtype.itemsize
+        truth_bodies = truths.tobytes()
+        j = 0  # the next truth
+        for i, (t, number, valid, has) in enumerate(zip(
+                records["t"].tolist(), records["cycle"].tolist(),
+                records["tracker_valid"].tolist(), has_truth.tolist(), strict=True)):
+            t_ns = round(t * 1e9)
+            self.add("/hil/cycle", CDR_HEADER + bodies[i * size:(i + 1) * size], t_ns)
+            if has:
+                self.add("/sim/tcp_truth",
+                         CDR_HEADER + truth_bodies[j * truth_size:(j + 1) * truth_size], t_ns)
+            if number % VIZ_EVERY == 0:  # the 3D view, at 100 Hz
+                self.add("/viz/reference", pose_json(t_ns, records[i]["x_r"]), t_ns)
+                if valid:
+                    self.add("/viz/measured", pose_json(t_ns, records[i]["x"]), t_ns)
+                if has:
+                    self.add("/viz/truth", pose_json(t_ns, truths[j]["position"],
+                                                     truths[j]["orientation"]), t_ns)
+            j += has
+
+    @staticmethod
+    def _truths(records: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """The ``/sim/tcp_truth`` records of ``slots`` that each hold a truth, whose
+        ``/hil/cycle`` records are ``records``."""
+        truths = np.zeros(slots.size, TCP_TRUTH.dtype)
+        truths["cycle"] = records["cycle"]
+        truths["position"] = slots["truth_position"]
+        orientation = truths["orientation"]
+        for j, rotation in enumerate(slots["truth_rotation"].reshape(-1, 3, 3)):
+            orientation[j] = quaternion_wxyz(rotation)
+        return truths
 
     def samples(self, samples: np.ndarray) -> None:
         for sample in samples:
@@ -136,9 +166,9 @@ def write(ring: Ring, tracker: Ring, path: str, flush_s: float,
         finished = ended = False
         last_flush = time.monotonic()
         while True:
-            taken = ring.take(4096)
+            taken = ring.take(BATCH)
             log.slots(taken)
-            log.samples(tracker.take(4096))
+            log.samples(tracker.take(BATCH))
             while not inbox.empty():
                 head, payload = inbox.get()
                 finished |= head["kind"] == "finish"
@@ -152,8 +182,8 @@ def write(ring: Ring, tracker: Ring, path: str, flush_s: float,
                 log.slots(ring.take())
                 log.samples(tracker.take())
                 break
-            if taken.size == 0:
-                time.sleep(0.002)
+            if taken.size < BATCH:  # drained: let the next batch gather
+                time.sleep(POLL_S)
         log.writer.finish()
         stream.flush()
         os.fsync(stream.fileno())
@@ -167,7 +197,8 @@ def main(argv: list[str]) -> int:
     messages: dict[str, int] = {}
     error = None
     inbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
-    threading.Thread(target=read_frames, args=(sys.stdin.buffer, inbox), daemon=True).start()
+    reader = threading.Thread(target=read_frames, args=(sys.stdin.buffer, inbox), daemon=True)
+    reader.start()
     live = None
     try:
         if live_at:
@@ -185,6 +216,9 @@ def main(argv: list[str]) -> int:
     except Exception as exc:  # the reason goes back to the controller
         error = f"{type(exc).__name__}: {exc}"
     print(json.dumps({"messages": messages, "error": error}), flush=True)
+    # the controller closes the pipe right after "finish": a reader still blocked in its read
+    # at the interpreter's shutdown would abort it
+    reader.join(READER_JOIN_S)
     return 0 if error is None else 1
 
 
