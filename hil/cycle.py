@@ -73,6 +73,7 @@ class ControlCycle:
         #: to it, with its datagram's sender id (``hil tracker register`` averages them)
         self.samples: list[tuple[int, Sample]] | None = None
         self.frame = frame
+        self._zero = np.zeros(model.robot.n_joints)
         #: the sender ids of every datagram read so far (a registration is for one tracker)
         self.senders: set[int] = set()
 
@@ -207,7 +208,7 @@ class ControlCycle:
         exchange = master.exchange
         assert exchange is not None
         if u is None or e_q is None:
-            zero = np.zeros_like(m.q)
+            zero = self._zero  # the recorder copies what it is given
             u, e_q = (zero if u is None else u), (zero if e_q is None else e_q)
         self.recorder.cycle(CycleRecord(
             m.cycle, m.time_ns, trial, lam, lam_dot, q_ref, m.q, m.qd, command, u, e_q, x_r, x,
