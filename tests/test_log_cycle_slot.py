@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -59,6 +61,16 @@ class _RingOnly:
         self.cycle_ring = Ring.create(SLOT, capacity)
 
 
+@contextmanager
+def recording(capacity: int, n_intervals: int) -> Iterator[tuple[CycleRecorder, Ring]]:
+    """A recorder on a ring of ``capacity`` slots of its own, and the ring (released after)."""
+    log = _RingOnly(capacity)
+    try:
+        yield CycleRecorder(log, n_intervals), log.cycle_ring  # type: ignore[arg-type]
+    finally:
+        log.cycle_ring.release()
+
+
 def varied(count: int, seed: int) -> list[CycleRecord]:
     """Records over the corners: no estimate, no truth, an invalid reference, λ < 0, λ ≥ 1 and
     on rounding edges, phases, times past 2^53 ns and negative, numpy scalars for flags."""
@@ -81,11 +93,8 @@ def varied(count: int, seed: int) -> list[CycleRecord]:
 
 
 def test_a_record_made_by_the_logger_is_the_one_the_cycle_packed() -> None:
-    log = _RingOnly(512)
     records = varied(400, 1)
-    recorder = CycleRecorder(log, 997)  # type: ignore[arg-type]
-    ring = log.cycle_ring
-    try:
+    with recording(512, 997) as (recorder, ring):
         for record in records:
             recorder.cycle(record)
         slots = ring.take()
@@ -99,8 +108,6 @@ def test_a_record_made_by_the_logger_is_the_one_the_cycle_packed() -> None:
             if record.truth is not None:
                 assert slot["truth_position"].tobytes() == record.truth.position.tobytes()
                 assert slot["truth_rotation"].tobytes() == record.truth.rotation.tobytes()
-    finally:
-        ring.release()
 
 
 def test_other_array_types_are_converted_as_numpy_converts_them() -> None:
@@ -115,11 +122,8 @@ def test_other_array_types_are_converted_as_numpy_converts_them() -> None:
         dict(u=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6]),
         dict(e_q=rng.normal(size=6).astype(">f8")),  # big endian
     ]
-    log = _RingOnly(16)
-    recorder = CycleRecorder(log, 100)  # type: ignore[arg-type]
-    ring = log.cycle_ring
     base = varied(1, 3)[0]
-    try:
+    with recording(16, 100) as (recorder, ring):
         expected = []
         for change in cases:
             recorder.cycle(replace(base, **change))
@@ -127,34 +131,23 @@ def test_other_array_types_are_converted_as_numpy_converts_them() -> None:
             expected.append(packed_before(converted, 100, 0))
         made = cycle_records(ring.take())
         assert [r.tobytes() for r in made] == expected
-    finally:
-        ring.release()
 
 
 def test_a_wrong_shape_is_refused_on_the_cycle_as_before() -> None:
-    log = _RingOnly(4)
-    recorder = CycleRecorder(log, 100)  # type: ignore[arg-type]
-    ring = log.cycle_ring
     base = varied(1, 4)[0]
-    try:
-        with pytest.raises(ValueError):
-            recorder.cycle(replace(base, q=np.zeros(5)))
-    finally:
-        ring.release()
+    with recording(4, 100) as (recorder, _), pytest.raises(ValueError):
+        recorder.cycle(replace(base, q=np.zeros(5)))
 
 
 def test_slots_a_caller_filled_are_written_as_they_are() -> None:
     """``SessionLog.claim`` slots between the recorder's, in slots the recorder used a lap
     before: their record byte for byte (its gap byte too), the recorder's made."""
-    log = _RingOnly(8)
-    recorder = CycleRecorder(log, 50)  # type: ignore[arg-type]
-    ring = log.cycle_ring
     records = varied(24, 5)
     fields = CYCLE.dtype.fields
     assert fields is not None
     gap = fields["output"][1] + 1  # the alignment byte before `overruns`
     assert fields["overruns"][1] == gap + 1
-    try:
+    with recording(8, 50) as (recorder, ring):
         expected = []
         for lap in range(3):
             for i, record in enumerate(records[8 * lap:8 * lap + 8]):
@@ -176,16 +169,11 @@ def test_slots_a_caller_filled_are_written_as_they_are() -> None:
                     expected.append(packed_before(record, 50, 0))
             made = cycle_records(ring.take())
             assert [r.tobytes() for r in made] == expected[8 * lap:]
-    finally:
-        ring.release()
 
 
 def test_a_full_ring_drops_the_recorders_records_and_counts_them() -> None:
-    log = _RingOnly(4)
-    recorder = CycleRecorder(log, 100)  # type: ignore[arg-type]
-    ring = log.cycle_ring
     records = varied(7, 6)
-    try:
+    with recording(4, 100) as (recorder, ring):
         for record in records[:6]:
             recorder.cycle(record)
         assert ring.dropped == 2 and ring.backlog == 4
@@ -193,8 +181,6 @@ def test_a_full_ring_drops_the_recorders_records_and_counts_them() -> None:
             packed_before(r, 100, 0) for r in records[:4]]
         recorder.cycle(records[6])  # room again; the record says what was lost before it
         assert cycle_records(ring.take())[0].tobytes() == packed_before(records[6], 100, 2)
-    finally:
-        ring.release()
 
 
 def test_the_path_index_is_pythons_int_and_modulo() -> None:
