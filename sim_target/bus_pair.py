@@ -101,11 +101,6 @@ class BusPairEnd(can.BusABC):
             self._waiting = False
         return (queue.popleft(), False) if queue else (None, False)
 
-    @property
-    def pending(self) -> int:
-        """Frames queued at this end, not read yet."""
-        return len(self._queue)
-
     def shutdown(self) -> None:
         super().shutdown()
         self._open = False

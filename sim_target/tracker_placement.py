@@ -123,13 +123,6 @@ class TrackerPlacement:
         r_bt = np.array(quat_to_matrix(self.orientation))
         return r_bt.T, -r_bt.T @ np.array(self.position_m, dtype=float)
 
-    def pose_in_tracker(self, position: np.ndarray,
-                        rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A pose in the base frame (position (3,) m, rotation (3, 3)) as the tracker's frame
-        has it: (R·x + t, R·Q)."""
-        r, t = self.tracker_from_base()
-        return r @ np.asarray(position) + t, r @ np.asarray(rotation)
-
 
 #: Where a plant profile without a ``[tracker]`` table puts the tracker: 3 m from the base,
 #: turned 30° about z and tilted by 1° and −2°, the reflector 2, −3 and 4 mm off the TCP. Every
